@@ -299,17 +299,18 @@ def normalise01(x, low, high):
 
 def retention_per_reset(steps, returns, reset_steps, low, high, window=None):
     """For each reset: the lowest normalised evaluation return in its window divided by the last
-    normalised return before it. The window runs from the reset up to the next reset (or `window` env
-    steps); an evaluation at the step of a reset counts as after it, since the scripts reset before they
-    evaluate within a step (Alg. 1's order). Retention is NaN where there is no evaluation before or in
-    the window, or where the return before was at the random level (nothing to lose)."""
+    normalised return before it. An evaluation at the step of a reset measures the agent before that reset
+    (every script evaluates before the resets of its step), so it is the last one "before"; the window runs
+    from after the reset up to and including the step of the next reset (or `window` env steps). Retention
+    is NaN where there is no evaluation before or in the window, or where the return before was at the
+    random level (nothing to lose)."""
     steps, returns = np.asarray(steps, dtype=float), np.asarray(returns, dtype=float)
     reset_steps = np.asarray(reset_steps, dtype=float)
     rows = []
     for j, s in enumerate(reset_steps):
         stop = reset_steps[j + 1] if j + 1 < len(reset_steps) else math.inf
-        after = (steps >= s) & (steps < stop) & (steps <= s + (window if window else math.inf))
-        before = steps < s
+        after = (steps > s) & (steps <= stop) & (steps <= s + (window if window else math.inf))
+        before = steps <= s
         row = {"reset_step": int(s), "before_step": None, "before": math.nan, "after_step": None,
                "after_min": math.nan, "before_norm": math.nan, "after_norm": math.nan, "retention": math.nan}
         if before.any():
@@ -696,9 +697,11 @@ def report(args):
         overall.append([method, len(rows), len(ok), fmt(float(np.median(ok)), 2) if len(ok) else "–",
                         f"{int((ok < args.collapse_below).sum())}/{len(ok)}"])
     window = f"{args.window} env steps or the next reset, whichever comes first" if args.window else "the next reset"
-    text = ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return from the reset up "
+    text = ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return after the reset, up "
             f"to {window}, divided by the last normalised evaluation return before it (1 = nothing lost, 0 = back to "
-            f"random). Collapsed = retention below {args.collapse_below:g}. Resets without an evaluation before them "
+            "random); an evaluation at the step of a reset measures the agent before it (the scripts evaluate before "
+            f"the resets of a step). Collapsed = retention below {args.collapse_below:g}. Resets without an evaluation "
+            "before them "
             "or in their window, or with a return at the random level before them, are not measurable.\n\n"
             "Median per method, all tasks:\n\n"
             + md_table(["Method", "resets", "measurable", "median retention", "collapsed"], overall)

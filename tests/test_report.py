@@ -85,26 +85,34 @@ def test_label_by_splits_methods_by_a_config_key():
 
 # ----------------------------------------------------------------------------- retention after resets
 STEPS = [1000, 2000, 3000, 4000, 5000, 6000, 7000, 8000, 9000, 10000]
-RETURNS = [0, 60, -80, -20, 40, 80, 70, 20, 90, 100]  # resets at 3000 and 7000; random -100, best 100
+RETURNS = [0, 60, 60, -80, 40, 80, 80, 20, 90, 100]  # resets at 3000 and 7000; random -100, best 100
 
 
 def test_retention_of_a_hand_made_curve_with_a_known_collapse():
     rows = REP.retention_per_reset(STEPS, RETURNS, [3000, 7000], low=-100, high=100)
-    # reset at 3000: last before is 60 at 2000 (0.8); the window [3000, 7000) has -80 at 3000 (0.1),
-    # the evaluation at the reset's own step counting as after it
-    assert (rows[0]["before_step"], rows[0]["after_step"]) == (2000, 3000)
+    # reset at 3000: the evaluation at 3000 came before it (60, 0.8); the window (3000, 7000] has -80 at 4000 (0.1)
+    assert (rows[0]["before_step"], rows[0]["after_step"]) == (3000, 4000)
     assert math.isclose(rows[0]["before_norm"], 0.8) and math.isclose(rows[0]["after_norm"], 0.1)
     assert math.isclose(rows[0]["retention"], 0.125)
-    # reset at 7000: before 80 (0.9); window [7000, end) lowest 20 at 8000 (0.6)
-    assert (rows[1]["before_step"], rows[1]["after_step"], rows[1]["after_min"]) == (6000, 8000, 20)
+    # reset at 7000: before 80 at 7000 (0.9); window (7000, end] lowest 20 at 8000 (0.6)
+    assert (rows[1]["before_step"], rows[1]["after_step"], rows[1]["after_min"]) == (7000, 8000, 20)
     assert math.isclose(rows[1]["retention"], 0.6 / 0.9)
+
+
+def test_an_evaluation_at_the_next_reset_step_still_belongs_to_the_window_of_the_reset_before():
+    returns = list(RETURNS)
+    returns[6] = -90  # at 7000: measured before the reset of 7000, so after the one of 3000 only
+    rows = REP.retention_per_reset(STEPS, returns, [3000, 7000], low=-100, high=100)
+    assert rows[0]["after_step"] == 7000 and rows[1]["before_step"] == 7000
 
 
 def test_the_window_limits_how_far_after_a_reset_the_lowest_return_is_sought():
     rows = REP.retention_per_reset(STEPS, RETURNS, [3000, 7000], low=-100, high=100, window=500)
-    assert rows[1]["after_step"] == 7000 and math.isclose(rows[1]["retention"], 0.85 / 0.9)
+    assert rows[1]["after_step"] is None and math.isnan(rows[1]["retention"])  # nothing in (7000, 7500]
     rows = REP.retention_per_reset(STEPS, RETURNS, [3000, 7000], low=-100, high=100, window=1000)
     assert rows[1]["after_step"] == 8000
+    rows = REP.retention_per_reset(STEPS, RETURNS, [3000, 7000], low=-100, high=100, window=2000)
+    assert rows[0]["after_step"] == 4000 and rows[1]["after_step"] == 8000
 
 
 def test_retention_works_the_same_for_negative_returns():
@@ -399,8 +407,8 @@ def test_report_on_the_logs_of_a_tiny_real_run(tiny_runs, tmp_path):
                          for r in runs if r["method"] == m]) for m in ["SAC", "RDE+SAC"]}
     scores = {r["method"]: float(r["mean"]) for r in read_csv(out / "scores.csv")}
     assert scores == pytest.approx(final, rel=1e-5)  # the CSV keeps 7 significant digits
-    # every reset of resets.csv is in the collapse table, with the last evaluation before it and the
-    # lowest evaluation from it up to the next reset
+    # every reset of resets.csv is in the collapse table, with the last evaluation at or before its step (the
+    # scripts evaluate before the resets of a step) and the lowest evaluation after it up to the next reset's step
     rows = read_csv(out / "collapse_resets.csv")
     for seed in (1, 2):
         d = str(tiny_runs / "b" / f"rde{seed}")
@@ -408,11 +416,13 @@ def test_report_on_the_logs_of_a_tiny_real_run(tiny_runs, tmp_path):
         evals = [(int(e["global_step"]), float(e["return_mean"])) for e in read_csv(os.path.join(d, "evals.csv"))]
         mine = [r for r in rows if r["dir"] == os.path.normpath(d)]
         assert [int(r["reset_step"]) for r in mine] == resets == [100, 200, 300, 400, 500]
-        assert mine[0]["before_step"] == ""  # the first evaluation is at the first reset's own step
+        assert int(mine[0]["before_step"]) == 100  # the first evaluation, at the first reset's own step
         for r, s, nxt in zip(mine, resets, resets[1:] + [10 ** 9]):
-            assert float(r["after_min"]) == pytest.approx(min(v for step, v in evals if s <= step < nxt), rel=1e-5)
-            if s > 100:
-                assert int(r["before_step"]) == max(step for step, _ in evals if step < s)
+            assert int(r["before_step"]) == s
+            if s < 500:
+                assert float(r["after_min"]) == pytest.approx(min(v for step, v in evals if s < step <= nxt), rel=1e-5)
+            else:
+                assert r["after_step"] == ""  # nothing was evaluated after the last reset
     assert (out / "report.md").exists() and (out / "collapse.md").exists()
     if make_figures:
         assert (out / "curves_Pendulum-v1_rr1.png").exists() and (out / "p_select_Pendulum-v1_rr1_RDE+SAC.png").exists()
