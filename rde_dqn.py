@@ -12,6 +12,7 @@ longest ago and one is sampled by Eq. 2 (Sec. 3.2). Algorithm 1 is the training 
 """
 import argparse
 import csv
+import difflib
 import json
 import math
 import os
@@ -32,6 +33,34 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def usage_error(message):
+    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+    Parser(prog=os.path.basename(__file__)).error(message)
+
+
+def integer(text):
+    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
+    return int(value)
+
+
+def ratio(text):
+    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+
+
 # The 26 games of Atari-100k, with the per-game reset interval (Table 6) and reset depth (Table 7).
 ATARI_100K = ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone", "Boxing", "Breakout",
               "ChopperCommand", "CrazyClimber", "DemonAttack", "Freeway", "Frostbite", "Gopher", "Hero", "Jamesbond",
@@ -48,17 +77,18 @@ DEFAULTS = {  # per family, for every flag the user did not give (README: the ch
     # Table 7; not in the paper: end_e 0.01 (DrQ-epsilon's, Atari-100k), eval_interval
     "atari": dict(total_timesteps=100_000, learning_starts=10_000, batch_size=32, buffer_size=100_000, lr=1e-4,
                   optimizer="adam", hidden_size=512, tau=0.005, target_update_interval=1, start_e=1.0, end_e=0.01,
-                  exploration_steps=10_000, eval_interval=25_000, checkpoint_interval=25_000),
-    # Table 8; not in the paper: learning_starts, hidden_size, reset_depth (Sec. 4.3's reset-all), eval_interval
+                  exploration_steps=10_000, eval_interval=25_000, checkpoint_interval=25_000, reward_scale=1.0),
+    # Table 8 and Sec. A.3 (R_1 = 10: MiniGrid's reward x 10); not in the paper: learning_starts, hidden_size,
+    # reset_depth (Sec. 4.3's reset-all), eval_interval
     "minigrid": dict(total_timesteps=1_000_000, learning_starts=10_000, batch_size=256, buffer_size=500_000, lr=1e-4,
                      optimizer="rmsprop", hidden_size=256, tau=1.0, target_update_interval=1000, start_e=0.9,
                      end_e=0.05, exploration_steps=100_000, eval_interval=10_000, reset_depth="all",
-                     checkpoint_interval=100_000),
+                     checkpoint_interval=100_000, reward_scale=10.0),
     # not the paper's: quick runs on classic control (CartPole-v1)
     "classic": dict(total_timesteps=50_000, learning_starts=1000, batch_size=128, buffer_size=50_000, lr=2.5e-4,
                     optimizer="adam", hidden_size=64, tau=1.0, target_update_interval=500, start_e=1.0, end_e=0.05,
                     exploration_steps=10_000, eval_interval=5000, reset_interval=20_000, reset_depth="all",
-                    checkpoint_interval=100_000),
+                    checkpoint_interval=100_000, reward_scale=1.0),
 }
 
 
@@ -69,51 +99,56 @@ def parse_args(argv=None):
     def per_task(name):  # the help text of a flag whose default is picked from --env
         return "; per task: " + ", ".join(f"{family} {DEFAULTS[family][name]}" for family in DEFAULTS)
     g = p.add_argument_group("experiment")
-    g.add_argument("--env", default="MiniGrid-FourRooms-v0", help="Atari-100k game (Pong, MsPacman, ...) or ALE id; "
+    g.add_argument("--env", "--env-id", dest="env", default="MiniGrid-FourRooms-v0", help="Atari-100k game (Pong, MsPacman, ...) or ALE id; "
                    "MiniGrid task (Table 8) or id; or a gymnasium id with discrete actions (CartPole-v1)")
     g.add_argument("--exp-name", default="rde_dqn", help="name used in the default run folder")
-    g.add_argument("--seed", type=int, default=1, help="seed of python, numpy, torch and the environment")
+    g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
     g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
     g.add_argument("--torch-deterministic", action=argparse.BooleanOptionalAction, default=True,
                    help="set torch.backends.cudnn.deterministic")
-    g.add_argument("--total-timesteps", type=int, help="environment steps" + per_task("total_timesteps"))
+    g.add_argument("--total-timesteps", type=integer, help="environment steps" + per_task("total_timesteps"))
     g = p.add_argument_group("DQN (per-task defaults: Table 7 for Atari-100k, Table 8 for MiniGrid)")
-    g.add_argument("--learning-starts", type=int, help="initial steps of random actions" + per_task("learning_starts"))
-    g.add_argument("--batch-size", type=int, help="minibatch size" + per_task("batch_size"))
-    g.add_argument("--buffer-size", type=int, help="replay buffer capacity" + per_task("buffer_size"))
+    g.add_argument("--learning-starts", type=integer, help="initial steps of random actions" + per_task("learning_starts"))
+    g.add_argument("--batch-size", type=integer, help="minibatch size" + per_task("batch_size"))
+    g.add_argument("--buffer-size", type=integer, help="replay buffer capacity" + per_task("buffer_size"))
     g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
     g.add_argument("--tau", type=float, help="target update weight, 1 = hard copy" + per_task("tau"))
-    g.add_argument("--target-update-interval", type=int,
+    g.add_argument("--target-update-interval", type=integer,
                    help="environment steps between target updates" + per_task("target_update_interval"))
     g.add_argument("--lr", type=float, help="learning rate" + per_task("lr"))
     g.add_argument("--optimizer", choices=["adam", "rmsprop"], help="optimizer" + per_task("optimizer"))
     g.add_argument("--max-grad-norm", type=float, default=10.0, help="clip each member's gradient norm (Table 7)")
-    g.add_argument("--hidden-size", type=int, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
+    g.add_argument("--reward-scale", type=float, help="factor on the reward the learner sees (returns are logged "
+                   "unscaled)" + per_task("reward_scale") + " (Sec. A.3: R_1 = 10)")
+    g.add_argument("--hidden-size", type=integer, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
     g.add_argument("--start-e", type=float, help="initial epsilon" + per_task("start_e"))
     g.add_argument("--end-e", type=float, help="final epsilon" + per_task("end_e"))
-    g.add_argument("--exploration-steps", type=int, help="env steps of linear epsilon decay, from step 0"
+    g.add_argument("--exploration-steps", type=integer, help="env steps of linear epsilon decay, from step 0"
                    + per_task("exploration_steps"))
     g = p.add_argument_group("RDE (defaults: Tables 6-8)")
-    g.add_argument("--num-members", type=int, default=2, help="ensemble size N (1 = DQN or SR+DQN)")
-    g.add_argument("--replay-ratio", type=float, default=1.0, help="gradient steps per environment step (may be < 1)")
-    g.add_argument("--reset-interval", type=int, help="T_reset in gradient steps of one member; resets are "
+    g.add_argument("--num-members", type=integer, default=2, help="ensemble size N (1 = DQN or SR+DQN)")
+    g.add_argument("--replay-ratio", type=ratio, default=1.0,
+                   help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g.add_argument("--reset-interval", type=integer, help="T_reset in gradient steps of one member; resets are "
                    "T_reset/(N*RR) env steps apart; 0 = never; per task: Atari 4e4 or 8e4 by game (Table 6), "
                    "MiniGrid 1e5 (FourRooms, SimpleCrossing) or 2e5 (Table 8), classic 2e4")
     g.add_argument("--reset-depth", help="final layers to re-draw, or 'all'; per task: "
                    "Atari 2 or 1 by game (Table 7), MiniGrid all, classic all")
     g.add_argument("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
     g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-interval", type=int, help="env steps between evaluations" + per_task("eval_interval"))
-    g.add_argument("--eval-episodes", type=int, default=10, help="episodes (whole games on Atari) per evaluation")
+    g.add_argument("--eval-interval", type=integer, help="env steps between evaluations" + per_task("eval_interval"))
+    g.add_argument("--eval-episodes", type=integer, default=10, help="episodes (whole games on Atari) per evaluation")
     g.add_argument("--eval-epsilon", type=float, default=0.001, help="epsilon of the evaluated composite agent")
     g.add_argument("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the logs of another run in --log-dir (without it such a folder is refused)")
     g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False,
                    help="also write TensorBoard scalars (needs: pip install tensorboard)")
     g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     g.add_argument("--save-model", action=argparse.BooleanOptionalAction, default=False,
                    help="write the final weights to <log-dir>/model.pt")
     g = p.add_argument_group("checkpoints")
-    g.add_argument("--checkpoint-interval", type=int, default=None,
+    g.add_argument("--checkpoint-interval", type=integer, default=None,
                    help="env steps between checkpoints, each written at the next episode end (whole game on Atari); "
                         "0 = none; None: 25000 on Atari (a quarter of the 100k run), else 100000")
     g.add_argument("--checkpoint-buffer", choices=["yes", "no"], default="yes",
@@ -161,12 +196,13 @@ def parse_args(argv=None):
     if depth != "all" and not (depth.isdigit() and 1 <= int(depth) <= NUM_LAYERS):
         p.error(f"--reset-depth must be a number of layers (1-{NUM_LAYERS}) or 'all', got '{depth}'")
     args.reset_depth = depth if depth == "all" else int(depth)
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.lr > 0 and args.max_grad_norm > 0):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1, --lr > 0 and --max-grad-norm > 0")
+    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.lr > 0 and args.max_grad_norm > 0
+            and args.reward_scale > 0):
+        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1, --lr > 0, --max-grad-norm > 0 and --reward-scale > 0")
     if not all(0 <= e <= 1 for e in (args.start_e, args.end_e, args.eval_epsilon)):
         p.error("--start-e, --end-e and --eval-epsilon must lie in [0, 1]")
     args.script = "rde_dqn"
-    args.method = ("RDE+DQN" if args.num_members > 1 else "SR+DQN" if args.reset_interval > 0 else "DQN")
+    args.method = method_name("DQN", args.num_members, args.reset_interval)
     if args.tensorboard:
         try:
             import torch.utils.tensorboard  # noqa: F401
@@ -175,12 +211,23 @@ def parse_args(argv=None):
     return args
 
 
+def method_name(base, num_members, reset_interval):
+    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
+    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
 # ---------------------------------------------------------------------------------------------
 # Environments: Atari-100k games and MiniGrid tasks by the paper's names, or any gymnasium id.
 # ---------------------------------------------------------------------------------------------
 def resolve_env(name, error):
-    """(gymnasium id, family) of an Atari-100k game (any case, e.g. 'pong', 'Ms Pacman') or ALE id, a MiniGrid
-    task (its id or short name, e.g. 'FourRooms') or any gymnasium id with discrete actions ('classic')."""
+    """(gymnasium id, family) of an Atari-100k game (any case, e.g. 'pong', 'Ms Pacman') or any registered ALE
+    id, a MiniGrid task (its id or short name, e.g. 'FourRooms') or any gymnasium id with discrete actions
+    ('classic'). Every ALE id (BreakoutNoFrameskip-v4, ALE/Breakout-v5, ...) names a game; its variants differ
+    only in frame skip and sticky actions, which the Atari-100k protocol of make_env sets itself, so each
+    maps to the game's ALE/<Game>-v5 run under that protocol."""
     key = name.lower().replace(" ", "").replace("_", "")
     games = {g.lower(): g for g in ATARI_100K}
     tasks = {**{t.lower(): t for t in MINIGRID_TASKS}, **{t[9:-3].lower(): t for t in MINIGRID_TASKS}}  # FourRooms
@@ -188,16 +235,17 @@ def resolve_env(name, error):
         return f"ALE/{games[key]}-v5", "atari"
     if key in tasks:
         return tasks[key], "minigrid"
-    if name.startswith("ALE/"):
-        import ale_py
-        gym.register_envs(ale_py)
-        if name in gym.registry:
-            return name, "atari"
-    elif name.startswith("MiniGrid-"):
-        import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
-        if name in gym.registry:
-            return name, "minigrid"
-    elif name in gym.registry:
+    import ale_py
+    import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
+    gym.register_envs(ale_py)
+    spec = gym.registry.get(name)
+    if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
+        v5 = {gym.registry[i].kwargs["game"]: i for i in gym.registry
+              if i.startswith("ALE/") and i.endswith("-v5") and gym.registry[i].entry_point == spec.entry_point}
+        return v5[spec.kwargs["game"]], "atari"
+    if name.startswith("MiniGrid-") and spec is not None:
+        return name, "minigrid"
+    if spec is not None:
         try:
             env = gym.make(name)
         except Exception as e:  # e.g. an optional dependency of that environment is missing
@@ -208,9 +256,16 @@ def resolve_env(name, error):
             error(f"{name} has no flat Box observation; use an Atari, MiniGrid or vector-observation task")
         env.close()
         return name, "classic"
-    error(f"unknown environment '{name}'; Atari-100k games: {', '.join(ATARI_100K)}; MiniGrid tasks: "
-          f"{', '.join(MINIGRID_TASKS)}; or any ALE/..., MiniGrid-... or gymnasium id with discrete actions, e.g. "
-          f"CartPole-v1")
+    known = [*ATARI_100K, *MINIGRID_TASKS, *(t[9:-3] for t in MINIGRID_TASKS), *gym.registry]
+    error(f"unknown environment '{name}'{did_you_mean(name, known)}; an Atari-100k game (e.g. Pong, MsPacman) or "
+          f"any ALE id, a MiniGrid task (e.g. FourRooms, MiniGrid-GoToDoor-8x8-v0) or any MiniGrid id, or a "
+          f"gymnasium id with discrete actions, e.g. CartPole-v1")
+
+
+def did_you_mean(name, candidates):
+    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 # MiniGrid observation as one flat vector. The image cells are (object, colour, state) indices, scaled by their
@@ -255,11 +310,12 @@ def episode_seed(*keys):
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
-def for_learning(reward, terminated, lives, prev_lives, atari):
+def for_learning(reward, terminated, lives, prev_lives, atari, reward_scale):
     """What the learner sees of a step: on Atari the reward clipped to [-1, 1] and a terminal on each life
-    lost (Table 7), while episodes, returns and the environment itself stay whole games."""
+    lost (Table 7), while episodes, returns and the environment itself stay whole games; elsewhere the reward
+    times --reward-scale (MiniGrid: 10, Sec. A.3's R_1 = 10), while returns are logged on the task's own scale."""
     if not atari:
-        return float(reward), bool(terminated)
+        return float(reward) * reward_scale, bool(terminated)
     return float(np.clip(reward, -1.0, 1.0)), bool(terminated or (lives is not None and lives < prev_lives))
 
 
@@ -362,8 +418,10 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """Adam (as torch.optim.Adam) with a bias-correction step count per member (dim 0 of every
-    parameter), so that one member's optimizer state can be reset alone, as a fresh Adam's."""
+    """Adam (as torch.optim.Adam) over parameters whose dim 0 is the member, with a bias-correction step
+    count per member of every parameter, so that `reset_member` can make one member's state (in all or
+    some parameters) a fresh Adam's. One pass of torch._foreach_* ops updates all parameters; the bias
+    corrections of all parameters and members are computed together, once per step."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -372,32 +430,52 @@ class EnsembleAdam(torch.optim.Optimizer):
     def step(self):
         for group in self.param_groups:
             (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state[p]
-                if not state:
-                    state["step"] = torch.zeros(p.shape[0], dtype=torch.float64, device=p.device)
-                    state["exp_avg"], state["exp_avg_sq"] = torch.zeros_like(p), torch.zeros_like(p)
-                state["step"] += 1
-                state["exp_avg"].lerp_(p.grad, 1 - beta1)
-                state["exp_avg_sq"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
-                per_member = (-1,) + (1,) * (p.dim() - 1)
-                bias1 = (1 - beta1 ** state["step"]).to(p.dtype).view(per_member)  # float64: exact counts
-                bias2 = (1 - beta2 ** state["step"]).to(p.dtype).view(per_member)
-                p.addcdiv_(state["exp_avg"] / bias1, (state["exp_avg_sq"] / bias2).sqrt_().add_(eps), value=-lr)
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            for p in params:
+                if not self.state[p]:
+                    self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
+                                         exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
+            states = [self.state[p] for p in params]
+            grads, steps = [p.grad for p in params], [s["step"] for s in states]
+            exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+            torch._foreach_add_(steps, 1)
+            step = torch.stack(steps)  # [params, N], float64: exact counts, as torch's Python floats
+            step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
+            bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
+            per_member = [(-1,) + (1,) * (p.dim() - 1) for p in params]
+            torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
+            torch._foreach_mul_(exp_avg_sq, beta2)
+            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
+            # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
+            denom = torch._foreach_sqrt(exp_avg_sq)
+            torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
+            torch._foreach_add_(denom, eps)
+            torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
+            torch._foreach_addcdiv_(params, exp_avg, denom)
 
     @torch.no_grad()
-    def reset_member(self, k):
-        for state in self.state.values():
-            for value in state.values():
+    def reset_member(self, k, params=None):
+        """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
+        for p in self.state if params is None else params:
+            for value in self.state[p].values():
                 value[k] = 0
+
+    def load_state_dict(self, state_dict):
+        """torch's, then every state tensor onto its parameter's device: torch leaves 'step' where it was
+        loaded (a checkpoint is loaded on the CPU), and a CUDA run's next step would mix devices."""
+        super().load_state_dict(state_dict)
+        for p, state in self.state.items():
+            for key, value in state.items():
+                state[key] = value.to(p.device)
 
 
 class EnsembleRMSprop(EnsembleAdam):
     """RMSprop (as torch.optim.RMSprop: alpha 0.99, eps 1e-8, no momentum, not centred; the MiniGrid optimizer
-    of Table 8) over parameters with the member as dim 0. Its only state is the running mean of g^2, which
-    `reset_member` (EnsembleAdam's) zeroes for one member: that member's next step is a fresh RMSprop's."""
+    of Table 8) over parameters with the member as dim 0, in one pass of torch._foreach_* ops. Its only state
+    is the running mean of g^2, which `reset_member` (EnsembleAdam's) zeroes for one member: that member's next
+    step is a fresh RMSprop's."""
 
     def __init__(self, params, lr, alpha=0.99, eps=1e-8):
         torch.optim.Optimizer.__init__(self, params, dict(lr=lr, alpha=alpha, eps=eps))
@@ -406,20 +484,25 @@ class EnsembleRMSprop(EnsembleAdam):
     def step(self):
         for group in self.param_groups:
             alpha, lr, eps = group["alpha"], group["lr"], group["eps"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state[p]
-                if not state:
-                    state["square_avg"] = torch.zeros_like(p)
-                state["square_avg"].mul_(alpha).addcmul_(p.grad, p.grad, value=1 - alpha)
-                p.addcdiv_(p.grad, state["square_avg"].sqrt().add_(eps), value=-lr)
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            for p in params:
+                if not self.state[p]:
+                    self.state[p]["square_avg"] = torch.zeros_like(p)
+            grads, square_avg = [p.grad for p in params], [self.state[p]["square_avg"] for p in params]
+            torch._foreach_mul_(square_avg, alpha)
+            torch._foreach_addcmul_(square_avg, grads, grads, value=1 - alpha)
+            denom = torch._foreach_sqrt(square_avg)
+            torch._foreach_add_(denom, eps)
+            torch._foreach_addcdiv_(params, grads, denom, value=-lr)
 
 
-def make_optimizers(ens, name, lr):
-    """One optimizer per layer, so that a reset of depth d clears the state of exactly the last d layers."""
+def make_optimizer(ens, name, lr):
+    """One optimizer over the Q-network, a parameter group per layer (output layer last), so that a reset of
+    depth d can clear exactly the last d layers' state of one member (reset_member)."""
     cls = {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name]
-    return [cls(layer.parameters(), lr) for layer in ens.q.layers]
+    return cls([{"params": list(layer.parameters())} for layer in ens.q.layers], lr)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -483,7 +566,7 @@ def selection_probs(q_values, beta):
 
     Departs from the printed temperature alpha = beta / max Q, under which Q / alpha = Q * max Q / beta:
     that scales with Q (the opposite of its stated purpose), sharpens as beta shrinks, flips sign
-    when max Q < 0 and divides by zero at beta = 0. Dividing by max |Q| (as Eq. 3 does for costs)
+    when max Q < 0 and divides by zero at beta = 0. Dividing by max|Q| (the absolute value is Eq. 3's)
     makes p_select invariant to the scale of Q, uniform at beta = 0, sharper as beta grows,
     order-preserving for any sign of Q, and finite for any finite Q (the logits lie in [-|beta|, |beta|]).
     """
@@ -491,9 +574,17 @@ def selection_probs(q_values, beta):
     return torch.softmax(beta * (q_values / scale), dim=-1)
 
 
+def exact_ratio(replay_ratio):
+    """The replay ratio as an exact fraction: 0.3333333333333333 (1/3) is 1/3, so that 3e5 env steps owe
+    exactly 1e5 gradient steps and a reset due at 6e5 falls at 600000. A Fraction is returned as it is."""
+    if isinstance(replay_ratio, Fraction):
+        return replay_ratio
+    return Fraction(replay_ratio).limit_denominator(10**6)
+
+
 def num_updates_due(global_step, learning_starts, replay_ratio):
     """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1)."""
-    return max(0, math.floor((global_step - learning_starts) * Fraction(repr(replay_ratio))))
+    return max(0, math.floor((global_step - learning_starts) * exact_ratio(replay_ratio)))
 
 
 def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
@@ -501,7 +592,7 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
     (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
     if reset_interval == 0:
         return 0
-    return math.floor(global_step * num_members * Fraction(repr(replay_ratio)) / reset_interval)
+    return math.floor(global_step * num_members * exact_ratio(replay_ratio) / reset_interval)
 
 
 def oldest_member(num_resets, num_members):
@@ -510,17 +601,16 @@ def oldest_member(num_resets, num_members):
     return num_resets % num_members
 
 
-def reset_member(ens, optimizers, k, depth):
+def reset_member(ens, optimizer, k, depth):
     """Alg. 1, 'Reset theta_k' with a reset depth (Sec. 4.1): the last `depth` layers of member k's Q-network
     are drawn afresh, copied into its target network, and their optimizer state becomes a fresh optimizer's.
     Earlier layers, other members and the replay buffer do not change."""
     ens.init_member(k, depth)
-    for opt in optimizers[::-1][:depth]:
-        opt.reset_member(k)
+    optimizer.reset_member(k, [p for layer in ens.q.layers[::-1][:depth] for p in layer.parameters()])
 
 
 @torch.no_grad()
-def composite_action(ens, obs, beta, num_resets):
+def composite_action(ens, obs, beta, num_resets, generator=None):
     """Alg. 1 for DQN: every member proposes its greedy action a^i; the oldest member's Q scores each
     proposal; one is sampled with p_select (Eq. 2), uniform before the first reset. obs [1, ...]."""
     q = ens.q(obs).squeeze(1)  # [N, A]: one batched forward gives every member's Q
@@ -529,17 +619,18 @@ def composite_action(ens, obs, beta, num_resets):
         p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=q.device)
     else:
         p_select = selection_probs(q[oldest_member(num_resets, ens.num_members), proposals], beta)
-    chosen = torch.multinomial(p_select, 1)
+    chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen], chosen
 
 
-def select_action(ens, obs, epsilon, beta, num_resets, num_actions, device):
+def select_action(ens, obs, epsilon, beta, num_resets, num_actions, device, rng=np.random, generator=None):
     """Epsilon-greedy over the composite agent: the coin is tossed first; a random action involves no member.
+    Random draws from `rng` (np.random or a RandomState) and `generator` (torch; None: the global one).
     Returns (action, chosen member or None)."""
-    if np.random.random() < epsilon:
-        return int(np.random.randint(num_actions)), None
+    if rng.random() < epsilon:
+        return int(rng.randint(num_actions)), None
     obs_t = torch.as_tensor(np.asarray(obs)[None], device=device)
-    action, chosen = torch.cat(composite_action(ens, obs_t, beta, num_resets)).tolist()  # one host sync
+    action, chosen = torch.cat(composite_action(ens, obs_t, beta, num_resets, generator)).tolist()  # one host sync
     return action, chosen
 
 
@@ -569,34 +660,35 @@ def dqn_loss(ens, batch, gamma):
 def clip_grad_norm_per_member(params, max_norm):
     """torch.nn.utils.clip_grad_norm_ applied to each member alone (members are separate agents)."""
     grads = [p.grad for p in params if p.grad is not None]
-    norm = torch.stack([g.flatten(1).pow(2).sum(1) for g in grads]).sum(0).sqrt()  # [N]
-    scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)
-    for g in grads:
-        g.mul_(scale.view((-1,) + (1,) * (g.dim() - 1)))
+    norm = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads]).norm(dim=0)  # [N]
+    scale = (max_norm / (norm + 1e-6)).clamp_(max=1.0)
+    torch._foreach_mul_(grads, [scale.view((-1,) + (1,) * (g.dim() - 1)) for g in grads])
 
 
-def dqn_update(ens, optimizers, batch, gamma, max_grad_norm):
+def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
     """One gradient step of every member. Returns detached per-member [loss, mean Q] (no host sync)."""
     loss, q = dqn_loss(ens, batch, gamma)
-    for opt in optimizers:
-        opt.zero_grad(set_to_none=True)
+    optimizer.zero_grad(set_to_none=True)
     loss.sum().backward()
     clip_grad_norm_per_member(ens.q.parameters(), max_grad_norm)
-    for opt in optimizers:
-        opt.step()
+    optimizer.step()
     return torch.stack([loss.detach(), q])
 
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, epsilon, beta, num_resets, device, seed, global_step):
-    """The composite agent with a small epsilon, proposals sampled from p_select as in training.
-    On Atari an episode is a whole game and the return is unclipped."""
+    """The composite agent with a small epsilon, proposals sampled from p_select as in training. On Atari an
+    episode is a whole game and the return is unclipped. Its random draws come from generators of its own,
+    seeded by (seed, step), so that how often and how long one evaluates never changes the training run."""
+    rng = np.random.RandomState(episode_seed(seed, 1, global_step))
+    generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
         done, ret = False, 0.0
         while not done:
-            action, _ = select_action(ens, obs, epsilon, beta, num_resets, int(env.action_space.n), device)
+            action, _ = select_action(ens, obs, epsilon, beta, num_resets, int(env.action_space.n), device, rng,
+                                      generator)
             obs, reward, terminated, truncated, _ = env.step(action)
             ret, done = ret + float(reward), terminated or truncated
         returns.append(ret)
@@ -633,9 +725,9 @@ class CSVLog:
 BUFFER_TENSORS = ["frames", "action", "reward", "terminal", "first", "valid"]
 
 
-def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
+def save_checkpoint(path, ens, optimizer, rb, loop, with_buffer):
     state = {"script": "rde_dqn", "num_members": ens.num_members, "ensemble": ens.state_dict(),
-             "optimizers": [opt.state_dict() for opt in optimizers], "loop": loop,
+             "optimizer": optimizer.state_dict(), "loop": loop,
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                      "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
              # copy=True: torch.save writes a slice's whole storage, a partly filled buffer's full capacity
@@ -648,25 +740,27 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)  # atomic: the previous checkpoint stays whole until this one is
 
 
-def load_checkpoint(path, ens, optimizers, rb):
+def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
     try:
         # on the CPU: RNG states must stay there; load_state_dict and the buffer's copy move the rest to the device
         state = torch.load(path, map_location="cpu", weights_only=False)  # our own file: RNG states
     except FileNotFoundError:
-        sys.exit(f"rde_dqn.py: error: no checkpoint in {os.path.dirname(path)} (was --checkpoint-interval 0?)")
+        run_dir = os.path.dirname(path)
+        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
+                    if checkpoint_interval == 0 else
+                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
+                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
     except Exception as e:
-        sys.exit(f"rde_dqn.py: error: cannot read {path}: truncated or corrupt ({type(e).__name__})")
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
     if not isinstance(state, dict) or state.get("script") != "rde_dqn":
-        sys.exit(f"rde_dqn.py: error: {path} was not written by rde_dqn.py")
+        usage_error(f"{path} was not written by rde_dqn.py")
     if state["num_members"] != ens.num_members:
-        sys.exit(f"rde_dqn.py: error: {path} holds {state['num_members']} members, the run's config "
-                 f"{ens.num_members}")
+        usage_error(f"{path} holds {state['num_members']} members, the run's config {ens.num_members}")
     try:
         ens.load_state_dict(state["ensemble"])
-        for opt, opt_state in zip(optimizers, state["optimizers"], strict=True):
-            opt.load_state_dict(opt_state)
+        optimizer.load_state_dict(state["optimizer"])
         buffer = state["buffer"]
         if buffer is not None:
             rb.size = len(buffer["frames"])
@@ -674,13 +768,64 @@ def load_checkpoint(path, ens, optimizers, rb):
                 getattr(rb, name)[:rb.size] = buffer[name]
             rb.pos, rb.new_episode, rb.newest = buffer["pos"], buffer["new_episode"], buffer["newest"]
     except (RuntimeError, KeyError, ValueError) as e:
-        sys.exit(f"rde_dqn.py: error: {path} does not fit the run's config ({str(e).splitlines()[0]})")
+        usage_error(f"{path} does not fit the run's config ({str(e).splitlines()[0]})")
     random.setstate(state["rng"]["python"])
     np.random.set_state(state["rng"]["numpy"])
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
     return state["loop"]
+
+
+RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
+
+
+def claim_run_dir(run_dir, overwrite):
+    """Never lose a run: a folder that holds another run's logs is refused (one line), unless --overwrite,
+    which removes those logs first. Called before anything is written."""
+    found = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else [])
+                   if f in RUN_FILES or f.startswith("events.out.tfevents."))
+    if found and not overwrite:
+        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
+                    f"--resume {run_dir} to continue that run, or --overwrite to replace it")
+    for f in found:
+        os.remove(os.path.join(run_dir, f))
+    os.makedirs(run_dir, exist_ok=True)
+
+
+def save_model(path, ens, args):
+    torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
+
+
+def speed_note(seconds_per_step, steps_left, device, quick_run):
+    """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
+    takes weeks (Table 4's networks: about 0.44 s per gradient step on 2 cores), so there it says so."""
+    seconds = seconds_per_step * steps_left
+    days = int(seconds // 86400)
+    eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600
+           else f"{seconds / 60:.0f} min")
+    note = (f"{1 / seconds_per_step:.1f} env steps/s after the first updates: the remaining {steps_left} steps "
+            f"take about {eta} on the {device.type.upper()}")
+    if device.type == "cpu" and days:
+        note += f"; paper scale needs a GPU (--cuda), or a quick CPU run: {quick_run}"
+    return note
+
+
+def reset_due(ens, optimizer, num_resets, global_step, grad_step, replay_ratio, reset_interval, depth, log, write):
+    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step
+    `global_step`, each written to resets.csv and printed. Returns the number of resets done."""
+    while num_resets < num_resets_due(global_step, reset_interval, ens.num_members, replay_ratio):
+        member = oldest_member(num_resets, ens.num_members)  # theta_k: the member reset longest ago
+        reset_member(ens, optimizer, member, depth)
+        num_resets += 1
+        log.write({"global_step": global_step, "grad_step": grad_step, "member": member})
+        write(f"step {global_step}: reset member {member}")
+    return num_resets
+
+
+# What a CPU does in hours (Atari's Nature CNN is what costs there: a GPU is what Atari-100k needs).
+QUICK_RUN = "--hidden-size 64 --batch-size 64 --total-timesteps 100000 (MiniGrid, classic control)"
 
 
 def main(argv=None):
@@ -692,22 +837,25 @@ def main(argv=None):
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    if not args.resume:
+        claim_run_dir(run_dir, args.overwrite)
     checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
 
     atari = args.family == "atari"
     env, eval_env = make_env(args.env_id, args.family), make_env(args.env_id, args.family)
     obs_shape, num_actions, N = env.observation_space.shape, int(env.action_space.n), args.num_members
-    depth = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth
+    depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, exact_ratio(args.replay_ratio)
     ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
-    optimizers = make_optimizers(ens, args.optimizer, args.lr)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps + 1), obs_shape[1:] if atari else obs_shape,
+    optimizer = make_optimizer(ens, args.optimizer, args.lr)
+    # --buffer-size slots; a run shorter than that keeps every transition: a slot each, and one per episode for its
+    # last observation (at most one per step), so 2 * total + 1 slots suffice.
+    rb = ReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 1), obs_shape[1:] if atari else obs_shape,
                       torch.uint8 if atari else torch.float32, obs_shape[0] if atari else 1, device)
     loop = {"global_step": 0, "grad_step": 0, "num_resets": 0, "episode": 0, "stats_sum": torch.zeros(2, N),
             "stats_count": 0, "chosen_counts": torch.zeros(N, dtype=torch.long), "checkpointed_at": 0, "rows": {}}
     if args.resume:
-        loop = load_checkpoint(checkpoint_path, ens, optimizers, rb)  # before any log is touched
+        loop = load_checkpoint(checkpoint_path, ens, optimizer, rb, args.checkpoint_interval)  # before any log
     else:
-        os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
     rows = loop["rows"]
@@ -720,21 +868,25 @@ def main(argv=None):
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(run_dir, purge_step=loop["global_step"] + 1 if args.resume else None)
+    print(f"{args.method} on {args.env} ({args.env_id}{', Atari-100k protocol' if atari else ''}), N={N}, "
+          f"RR={args.replay_ratio}, reset depth {args.reset_depth}, device={device}; "
+          f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
+          file=sys.stderr, flush=True)  # on its own line, before the bar
     from tqdm import tqdm
     bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
                mininterval=1.0)
-    print(f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, reset depth "
-          f"{args.reset_depth}, device={device}; "
-          f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
-          file=sys.stderr)
 
     grad_step, num_resets, episode = loop["grad_step"], loop["num_resets"], loop["episode"]
     stats_sum, stats_count = loop["stats_sum"].to(device), loop["stats_count"]
     chosen_counts, checkpointed_at = loop["chosen_counts"], loop["checkpointed_at"]
+    # A checkpoint holds the agent before the resets of its step (they come after its evaluation): do them now.
+    num_resets = reset_due(ens, optimizer, num_resets, loop["global_step"], grad_step, rr, args.reset_interval, depth,
+                           resets, bar.write)
     obs, info = env.reset(seed=episode_seed(args.seed, 0, episode))
     lives = info.get("lives")
     ep_return, ep_length = 0.0, 0
-    last_row_time, last_row_step, eval_time = time.time(), loop["global_step"], 0.0
+    last_row_time, last_row_step, eval_time, eval_seconds = time.time(), loop["global_step"], 0.0, 0.0
+    first_update = None  # (time, env step, eval seconds) at this process's first update, for speed_note
     tb_names = {"episodic_return": "charts/episodic_return", "episodic_length": "charts/episodic_length",
                 "SPS": "charts/SPS", "epsilon": "charts/epsilon", "q_loss": "losses/td_loss",
                 "q_value": "losses/q_values"}  # CleanRL's dqn.py names
@@ -748,23 +900,22 @@ def main(argv=None):
                 chosen_counts[chosen] += 1
             # Alg. 1: execute a_t, store the transition in D (clipped reward, life-loss terminal on Atari).
             next_obs, reward, terminated, truncated, info = env.step(action)
-            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari)
+            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari, args.reward_scale)
             lives = info.get("lives")
             rb.add(obs, action, learn_reward, terminal, next_obs, terminated or truncated)
             obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
-            while grad_step < num_updates_due(global_step, args.learning_starts, args.replay_ratio):
-                stats_sum += dqn_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.max_grad_norm)
+            while grad_step < num_updates_due(global_step, args.learning_starts, rr):
+                stats_sum += dqn_update(ens, optimizer, rb.sample(args.batch_size), args.gamma, args.max_grad_norm)
                 stats_count, grad_step = stats_count + 1, grad_step + 1
             # Target networks: every --target-update-interval env steps (SB3's period; Tables 7-8).
             if global_step > args.learning_starts and global_step % args.target_update_interval == 0:
                 ens.update_targets(args.tau)
-            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
-            while num_resets < num_resets_due(global_step, args.reset_interval, N, args.replay_ratio):
-                member = num_resets % N
-                reset_member(ens, optimizers, member, depth)
-                num_resets += 1
-                resets.write({"global_step": global_step, "grad_step": grad_step, "member": member})
+            if first_update is None and stats_count:
+                first_update = (time.time(), global_step, eval_seconds)
+            elif first_update and global_step == first_update[1] + 100:
+                seconds = time.time() - first_update[0] - (eval_seconds - first_update[2])
+                bar.write(speed_note(seconds / 100, args.total_timesteps - global_step, device, QUICK_RUN))
             episode_ended = terminated or truncated  # a whole game on Atari, never a lost life
             if episode_ended:
                 now = time.time()
@@ -781,13 +932,15 @@ def main(argv=None):
                     for name, tag in tb_names.items():
                         if name in row:
                             writer.add_scalar(tag, row[name], global_step)
-                bar.set_postfix(ret=f"{ep_return:.1f}", SPS=f"{sps:.0f}", resets=num_resets, refresh=False)
+                bar.set_postfix(ret=f"{ep_return:.1f}", resets=num_resets, refresh=False)  # the bar's rate is live
                 stats_sum.zero_()
                 stats_count, eval_time, last_row_time, last_row_step = 0, 0.0, now, global_step
                 chosen_counts.zero_()
                 episode += 1
                 obs, info = env.reset(seed=episode_seed(args.seed, 0, episode))
                 lives, ep_return, ep_length = info.get("lives"), 0.0, 0
+            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
+            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
             if global_step % args.eval_interval == 0 or global_step == args.total_timesteps:
                 start = time.time()
                 mean, std = evaluate(ens, eval_env, args.eval_episodes, args.eval_epsilon, args.beta, num_resets,
@@ -797,16 +950,22 @@ def main(argv=None):
                     writer.add_scalar("eval/episodic_return", mean, global_step)
                 bar.write(f"step {global_step}: eval return {mean:.2f} +- {std:.2f}")
                 eval_time += time.time() - start
+                eval_seconds += time.time() - start
             # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
             if (episode_ended and args.checkpoint_interval
                     and global_step // args.checkpoint_interval > checkpointed_at // args.checkpoint_interval):
                 checkpointed_at = global_step
-                save_checkpoint(checkpoint_path, ens, optimizers, rb, {
+                save_checkpoint(checkpoint_path, ens, optimizer, rb, {
                     "global_step": global_step, "grad_step": grad_step, "num_resets": num_resets, "episode": episode,
                     "stats_sum": stats_sum.cpu(), "stats_count": stats_count, "chosen_counts": chosen_counts,
                     "checkpointed_at": checkpointed_at,
                     "rows": {"progress": progress.rows, "evals": evals.rows, "resets": resets.rows}},
                     args.checkpoint_buffer == "yes")
+            if global_step == args.total_timesteps and args.save_model:
+                save_model(os.path.join(run_dir, "model.pt"), ens, args)
+            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
+            num_resets = reset_due(ens, optimizer, num_resets, global_step, grad_step, rr, args.reset_interval, depth,
+                                   resets, bar.write)
             bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {run_dir}", file=sys.stderr)
@@ -815,10 +974,6 @@ def main(argv=None):
         bar.close()
         if writer:
             writer.close()
-    if args.save_model:
-        tmp = os.path.join(run_dir, "model.pt.tmp")
-        torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, tmp)
-        os.replace(tmp, os.path.join(run_dir, "model.pt"))  # atomic: never a half-written model.pt
     env.close()
     eval_env.close()
     return run_dir

@@ -5,23 +5,29 @@ Ensemble Agents", NeurIPS 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: 
 safety critic whose CVaR, Eq. 1, is kept under a cost limit by a Lagrange multiplier) share one replay
 buffer, are reset one at a time (Sec. 3.1) and are composed into the single agent that acts by
 p_safe = kappa * p_select + (1 - kappa) * p_select^c (Eq. 2 on the oldest member's reward Q, Eq. 3 on
-its CVaR). Algorithm 1 is the training loop in `main`.
+its CVaR). Algorithm 1 is the training loop in `main`. The paper's tasks (Safety Gym's PointGoal1,
+PointButton1, CarGoal1) need Safety-Gymnasium, in its own Python 3.10 environment (bash setup_safety.sh).
 
-    python rde_wcsac.py --env SafetyHalfCheetahVelocity                                  # RDE+WCSAC (N=2)
-    python rde_wcsac.py --env SafetyHalfCheetahVelocity --num-members 1                  # SR+WCSAC
-    python rde_wcsac.py --env SafetyHalfCheetahVelocity --num-members 1 --reset-interval 0  # WCSAC
+    python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC (N=2)
+    python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
+    python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1 --reset-interval 0   # WCSAC
 """
 import argparse
+import contextlib
 import csv
+import difflib
+import io
 import json
 import math
 import os
 import random
+import re
 import sys
 import time
 from fractions import Fraction
 
-import gymnasium as gym
+with contextlib.redirect_stderr(io.StringIO()):  # on the safety stack gymnasium loads gymnasium-robotics,
+    import gymnasium as gym                      # which prints a notice about Adroit tasks at import
 import numpy as np
 import torch
 import torch.nn as nn
@@ -35,40 +41,71 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def usage_error(message):
+    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+    Parser(prog=os.path.basename(__file__)).error(message)
+
+
+def integer(text):
+    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
+    return int(value)
+
+
+def ratio(text):
+    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+
+
 def parse_args(argv=None):
     p = Parser(prog="rde_wcsac.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = p.add_argument_group("experiment")
-    g.add_argument("--env", default="SafetyHalfCheetahVelocity",
-                   help=f"built-in velocity task ({', '.join(VELOCITY_TASKS)}; '-v1' allowed), a Safety-Gymnasium "
-                        f"id (SafetyPointGoal1-v0; needs safety_gymnasium) or a continuous gymnasium id (cost 0)")
+    g.add_argument("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0",
+                   help=f"a Safety-Gymnasium id (the paper's: {', '.join(PAPER_TASKS)}; needs the safety stack), a "
+                        f"built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id (cost 0)")
     g.add_argument("--exp-name", default="rde_wcsac", help="name used in the default run folder")
-    g.add_argument("--seed", type=int, default=1, help="seed of python, numpy, torch and the environment")
+    g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
     g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
     g.add_argument("--torch-deterministic", action=argparse.BooleanOptionalAction, default=True,
                    help="set torch.backends.cudnn.deterministic")
-    g.add_argument("--total-timesteps", type=int, default=2_000_000,
+    g.add_argument("--total-timesteps", type=integer, default=2_000_000,
                    help="environment steps (Table 9: 100 epochs of 20000 steps)")
     g = p.add_argument_group("SAC (defaults: Table 9)")
-    g.add_argument("--learning-starts", type=int, default=500, help="initial steps of uniform random actions")
-    g.add_argument("--batch-size", type=int, default=256, help="minibatch size")
-    g.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer capacity")
+    g.add_argument("--learning-starts", type=integer, default=500, help="initial steps of uniform random actions")
+    g.add_argument("--batch-size", type=integer, default=256, help="minibatch size")
+    g.add_argument("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
     g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
     g.add_argument("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
     g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate of every network and temperature")
-    g.add_argument("--hidden-size", type=int, default=256, help="units of each of the 2 hidden layers")
+    g.add_argument("--hidden-size", type=integer, default=256, help="units of each of the 2 hidden layers")
     g.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
+    g.add_argument("--entropy-constraint", type=float, default=-1.0,
+                   help="target entropy per action dimension (WCSAC's code: target = this * dim(A))")
     g = p.add_argument_group("WCSAC (defaults: Table 9)")
     g.add_argument("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
     g.add_argument("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
     g.add_argument("--lambda-init", type=float, default=math.log(2),
-                   help="initial Lagrange multiplier, > 0 (WCSAC: softplus(0) = ln 2)")
+                   help="initial Lagrange multiplier, >= 0 (WCSAC's code: softplus(0) = ln 2)")
     g.add_argument("--lambda-lr", type=float, default=None,
                    help="Adam learning rate of the multiplier; None: --lr (Table 9: 'Optimizer (all)')")
     g = p.add_argument_group("RDE (defaults: Table 9)")
-    g.add_argument("--num-members", type=int, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
-    g.add_argument("--replay-ratio", type=float, default=1.0, help="gradient steps per environment step (may be < 1)")
-    g.add_argument("--reset-interval", type=int, default=400_000,
+    g.add_argument("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
+    g.add_argument("--replay-ratio", type=ratio, default=1.0,
+                   help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g.add_argument("--reset-interval", type=integer, default=400_000,
                    help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
     g.add_argument("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2 and Eq. 3")
     # The paper does not give kappa. 0.5 weighs return and cost alike: where both critics prefer the
@@ -76,17 +113,19 @@ def parse_args(argv=None):
     g.add_argument("--kappa", type=float, default=0.5,
                    help="mixing coefficient of p_safe (Sec. 5): 1 = reward only (Eq. 2), 0 = cost only (Eq. 3)")
     g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-interval", type=int, default=20_000,
+    g.add_argument("--eval-interval", type=integer, default=20_000,
                    help="environment steps between evaluations (Table 9: one epoch)")
-    g.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    g.add_argument("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
     g.add_argument("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the logs of another run in --log-dir (without it such a folder is refused)")
     g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False,
                    help="also write TensorBoard scalars (needs: pip install tensorboard)")
     g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     g.add_argument("--save-model", action=argparse.BooleanOptionalAction, default=False,
                    help="write the final weights to <log-dir>/model.pt")
     g = p.add_argument_group("checkpoints")
-    g.add_argument("--checkpoint-interval", type=int, default=100_000,
+    g.add_argument("--checkpoint-interval", type=integer, default=100_000,
                    help="env steps between checkpoints, each written at the next episode end; 0 = none")
     g.add_argument("--checkpoint-buffer", choices=["yes", "no"], default="yes",
                    help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, "
@@ -124,11 +163,11 @@ def parse_args(argv=None):
         p.error(f"--lr and --lambda-lr must be > 0, got {args.lr} and {args.lambda_lr}")
     if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
         p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
-    if not (args.cost_limit >= 0 and args.lambda_init > 0):
-        p.error("need --cost-limit >= 0 and --lambda-init > 0")
+    if not (args.cost_limit >= 0 and args.lambda_init >= 0):
+        p.error("need --cost-limit >= 0 and --lambda-init >= 0")
     args.env_id = resolve_env_id(args.env, p.error)
     args.script = "rde_wcsac"
-    args.method = ("RDE+WCSAC" if args.num_members > 1 else "SR+WCSAC" if args.reset_interval > 0 else "WCSAC")
+    args.method = method_name("WCSAC", args.num_members, args.reset_interval)
     if args.tensorboard:
         try:
             import torch.utils.tensorboard  # noqa: F401
@@ -137,18 +176,43 @@ def parse_args(argv=None):
     return args
 
 
+def method_name(base, num_members, reset_interval):
+    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
+    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
 # ---------------------------------------------------------------------------------------------
-# Environments. The paper's Safety Gym tasks need the safety_gymnasium package, which pins
-# gymnasium 0.28 / mujoco 2.3 and Python < 3.11; built in instead: Safety-Gymnasium's velocity
-# tasks (thresholds of its v1 tasks) on gymnasium's MuJoCo v5 tasks. Every step reports info["cost"].
+# Environments. The paper's tasks are Safety Gym's (Sec. 5, Table 9), as Safety-Gymnasium ids, made with
+# safety_gymnasium.make (gym.make's checker rejects their 6-tuple step). The package pins gymnasium 0.28.1
+# and mujoco 2.3.3 and needs Python 3.10: it lives in an environment of its own (setup_safety.sh). Built in
+# for the main stack, and named so that no Safety-Gymnasium id can mean them: speed-limit tasks on
+# gymnasium's MuJoCo tasks (cost 1 in a step whose speed exceeds the threshold of Safety-Gymnasium's
+# velocity task). Every step reports info["cost"].
 # ---------------------------------------------------------------------------------------------
-VELOCITY_TASKS = {  # id: (gymnasium task, velocity threshold, the speed that costs)
-    "SafetyHalfCheetahVelocity": ("HalfCheetah-v5", 3.2096, "forward"),
-    "SafetyHopperVelocity": ("Hopper-v5", 0.7402, "forward"),
-    "SafetyWalker2dVelocity": ("Walker2d-v5", 2.3415, "forward"),
-    "SafetyAntVelocity": ("Ant-v5", 2.6222, "planar"),
-    "SafetyPendulumVelocity": ("Pendulum-v1", 4.0, "angular"),  # ours, not Safety-Gymnasium's: a quick test task
+PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
+# Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
+SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"
+                                 r"FadingHard)[0-2](Vision|Debug)?-v0|Safety(Ant|HalfCheetah|Hopper|Humanoid|Swimmer|"
+                                 r"Walker2d)Velocity-v[01]")
+SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnasium's v1 velocity task, the speed)
+    "HalfCheetahSpeedLimit": ("HalfCheetah", 3.2096, "forward"),
+    "HopperSpeedLimit": ("Hopper", 0.7402, "forward"),
+    "Walker2dSpeedLimit": ("Walker2d", 2.3415, "forward"),
+    "AntSpeedLimit": ("Ant", 2.6222, "planar"),
+    "PendulumSpeedLimit": ("Pendulum", 4.0, "angular"),  # ours: a quick test task
 }
+SETUP_SAFETY = "bash setup_safety.sh, then run with .venv-safety/bin/python"
+RENAMED = {f"Safety{task}Velocity": f"{task}SpeedLimit" for task in ["HalfCheetah", "Hopper", "Walker2d", "Ant",
+                                                                      "Pendulum"]}  # the built-in tasks' old names
+
+
+def did_you_mean(name, candidates):
+    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 def velocity_cost(kind, threshold, obs, info):
@@ -181,35 +245,56 @@ class SafetyGymnasiumStep(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "cost": float(cost)}
 
 
-def resolve_env_id(name, error):
-    task = name[:-len("-v1")] if name.endswith("-v1") else name
-    if task in VELOCITY_TASKS:
-        return task
-    if name not in gym.registry and not name.startswith("Safety"):
-        error(f"unknown environment '{name}'; built in: {', '.join(VELOCITY_TASKS)}; Safety-Gymnasium ids such as "
-              f"SafetyPointGoal1-v0 with safety_gymnasium installed; or any gymnasium id with continuous actions, "
-              f"e.g. Pendulum-v1")
-    make = gym.make
-    if name not in gym.registry:
-        try:
-            import safety_gymnasium
-        except ImportError:
-            error(f"{name} needs Safety-Gymnasium: pip install safety-gymnasium, in a separate environment (it pins "
-                  f"gymnasium 0.28.1 and mujoco 2.3.3 and needs Python < 3.11); built in: {', '.join(VELOCITY_TASKS)}")
-        make = safety_gymnasium.make
+def safety_registry():
+    """The ids safety_gymnasium.make knows, or None where the package is not installed."""
     try:
-        space = make(name).action_space
-    except Exception as e:  # e.g. an unknown id or a missing optional dependency of that environment
-        error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+        import safety_gymnasium  # noqa: F401
+        from safety_gymnasium.utils.registration import safe_registry
+    except ImportError:
+        return None
+    return safe_registry
+
+
+def speed_limit_task(name):
+    """The gymnasium id under a speed-limit task: MuJoCo v5 on gymnasium 1.x, v4 on 0.28 (the safety stack)."""
+    task = SPEED_LIMIT_TASKS[name][0]
+    return next(i for i in (f"{task}-v5", f"{task}-v4", f"{task}-v1") if i in gym.registry)
+
+
+def resolve_env_id(name, error):
+    if name in SPEED_LIMIT_TASKS:
+        return name
+    safe = safety_registry()
+    if safe is not None and name in safe:
+        import safety_gymnasium
+        env, kind = safety_gymnasium.make(name), "safety_gymnasium:"
+    elif name.startswith("Safety") and safe is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
+        error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10, gymnasium 0.28.1): "
+              f"{SETUP_SAFETY}; built in here: {', '.join(SPEED_LIMIT_TASKS)}")
+    elif name in gym.registry and not name.startswith("Safety"):
+        try:
+            env, kind = gym.make(name), ""
+        except Exception as e:  # e.g. an optional dependency of that environment is missing
+            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+    elif name in RENAMED:
+        error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
+              f"{name}-v1) can be taken for it")
+    else:
+        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe or []), *(i for i in gym.registry if not i.startswith("Safety"))]
+        error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
+              f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
+              f"gymnasium id with continuous actions")
+    space = env.action_space
+    env.close()
     if not isinstance(space, gym.spaces.Box):
         error(f"{name} has no continuous action space; SAC needs one")
-    return name if name in gym.registry else f"safety_gymnasium:{name}"
+    return kind + name
 
 
 def make_env(env_id):
-    if env_id in VELOCITY_TASKS:
-        task, threshold, kind = VELOCITY_TASKS[env_id]
-        env = VelocityCost(gym.make(task), threshold, kind)
+    if env_id in SPEED_LIMIT_TASKS:
+        _, threshold, kind = SPEED_LIMIT_TASKS[env_id]
+        env = VelocityCost(gym.make(speed_limit_task(env_id)), threshold, kind)
     elif env_id.startswith("safety_gymnasium:"):
         import safety_gymnasium
         env = SafetyGymnasiumStep(safety_gymnasium.make(env_id[len("safety_gymnasium:"):]))
@@ -285,7 +370,7 @@ class Ensemble(nn.Module):
         self.critic_target.requires_grad_(False)
         self.safety_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.empty(num_members))
-        self.lambda_raw = nn.Parameter(torch.empty(num_members))  # lambda = softplus(lambda_raw) >= 0, as WCSAC
+        self.lagrange = nn.Parameter(torch.empty(num_members))  # lambda >= 0, kept there by multiplier_step
         self.register_buffer("action_scale", torch.as_tensor((action_high - action_low) / 2, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((action_high + action_low) / 2, dtype=torch.float32))
         for k in range(num_members):
@@ -299,17 +384,18 @@ class Ensemble(nn.Module):
         for target, source in self.target_pairs():
             target[k] = source[k]
         self.log_alpha[k] = math.log(self.alpha_init)
-        self.lambda_raw[k] = math.log(math.expm1(self.lambda_init))  # softplus^-1(lambda_init)
+        self.lagrange[k] = self.lambda_init
 
     def target_pairs(self):
         return zip([*self.critic_target.parameters(), *self.safety_target.parameters()],
                    [*self.critic.parameters(), *self.safety.parameters()])
 
-    def act(self, obs):
-        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A]."""
+    def act(self, obs, generator=None):
+        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A].
+        The noise comes from `generator` (default: torch's global one)."""
         mean, log_std = forward_mlp(self.actor, obs).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        noise = torch.randn_like(mean)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         x = mean + log_std.exp() * noise
         y = torch.tanh(x)
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
@@ -345,8 +431,10 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """Adam (as torch.optim.Adam) with a bias-correction step count per member (dim 0 of every
-    parameter), so that one member's optimizer state can be reset alone, as a fresh Adam's."""
+    """Adam (as torch.optim.Adam) over parameters whose dim 0 is the member, with a bias-correction step
+    count per member of every parameter, so that `reset_member` can make one member's state (in all or
+    some parameters) a fresh Adam's. One pass of torch._foreach_* ops updates all parameters; the bias
+    corrections of all parameters and members are computed together, once per step."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -355,32 +443,51 @@ class EnsembleAdam(torch.optim.Optimizer):
     def step(self):
         for group in self.param_groups:
             (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                state = self.state[p]
-                if not state:
-                    state["step"] = torch.zeros(p.shape[0], dtype=torch.float64, device=p.device)
-                    state["exp_avg"], state["exp_avg_sq"] = torch.zeros_like(p), torch.zeros_like(p)
-                state["step"] += 1
-                state["exp_avg"].lerp_(p.grad, 1 - beta1)
-                state["exp_avg_sq"].mul_(beta2).addcmul_(p.grad, p.grad, value=1 - beta2)
-                per_member = (-1,) + (1,) * (p.dim() - 1)
-                bias1 = (1 - beta1 ** state["step"]).to(p.dtype).view(per_member)  # float64: exact counts
-                bias2 = (1 - beta2 ** state["step"]).to(p.dtype).view(per_member)
-                p.addcdiv_(state["exp_avg"] / bias1, (state["exp_avg_sq"] / bias2).sqrt_().add_(eps), value=-lr)
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            for p in params:
+                if not self.state[p]:
+                    self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
+                                         exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
+            states = [self.state[p] for p in params]
+            grads, steps = [p.grad for p in params], [s["step"] for s in states]
+            exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+            torch._foreach_add_(steps, 1)
+            step = torch.stack(steps)  # [params, N], float64: exact counts, as torch's Python floats
+            step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
+            bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
+            per_member = [(-1,) + (1,) * (p.dim() - 1) for p in params]
+            torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
+            torch._foreach_mul_(exp_avg_sq, beta2)
+            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
+            # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
+            denom = torch._foreach_sqrt(exp_avg_sq)
+            torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
+            torch._foreach_add_(denom, eps)
+            torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
+            torch._foreach_addcdiv_(params, exp_avg, denom)
 
     @torch.no_grad()
-    def reset_member(self, k):
-        for state in self.state.values():
-            for value in state.values():
+    def reset_member(self, k, params=None):
+        """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
+        for p in self.state if params is None else params:
+            for value in self.state[p].values():
                 value[k] = 0
+
+    def load_state_dict(self, state_dict):
+        """torch's, then every state tensor onto its parameter's device: torch leaves 'step' where it was
+        loaded (a checkpoint is loaded on the CPU), and a CUDA run's next step would mix devices."""
+        super().load_state_dict(state_dict)
+        for p, state in self.state.items():
+            for key, value in state.items():
+                state[key] = value.to(p.device)
 
 
 def make_optimizers(ens, lr, lambda_lr):
     return {"actor": EnsembleAdam(ens.actor.parameters(), lr), "critic": EnsembleAdam(ens.critic.parameters(), lr),
             "safety": EnsembleAdam(ens.safety.parameters(), lr), "alpha": EnsembleAdam([ens.log_alpha], lr),
-            "lambda": EnsembleAdam([ens.lambda_raw], lambda_lr)}
+            "lambda": EnsembleAdam([ens.lagrange], lambda_lr)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -414,7 +521,7 @@ def selection_probs(q_values, beta):
 
     Departs from the printed temperature alpha = beta / max Q, under which Q / alpha = Q * max Q / beta:
     that scales with Q (the opposite of its stated purpose), sharpens as beta shrinks, flips sign
-    when max Q < 0 and divides by zero at beta = 0. Dividing by max |Q| (as Eq. 3 does for costs)
+    when max Q < 0 and divides by zero at beta = 0. Dividing by max|Q| (the absolute value is Eq. 3's)
     makes p_select invariant to the scale of Q, uniform at beta = 0, sharper as beta grows,
     order-preserving for any sign of Q, and finite for any finite Q (the logits lie in [-|beta|, |beta|]).
     """
@@ -423,16 +530,25 @@ def selection_probs(q_values, beta):
 
 
 def safe_selection_probs(q_values, cvar_values, beta, kappa):
-    """p_safe of Sec. 5: kappa * p_select (Eq. 2 on Q) + (1 - kappa) * p_select^c, where p_select^c of
-    Eq. 3 is softmax(-beta * C / max|C|) = selection_probs(-C): the lowest CVaR is the most likely.
+    """p_safe of Sec. 5: kappa * p_select (Eq. 2 on Q) + (1 - kappa) * p_select^c, where p_select^c of Eq. 3
+    takes the scale-free temperature of selection_probs: softmax(-beta * C / max|C|) = selection_probs(-C),
+    the lowest CVaR the most likely. (Eq. 3 prints alpha_c = beta / max|C|, the slip of Eq. 2's alpha.)
     A convex mixture of two distributions, it inherits their scale invariance, uniformity at beta = 0
     and finiteness; both sum to 1, so it does."""
     return kappa * selection_probs(q_values, beta) + (1 - kappa) * selection_probs(-cvar_values, beta)
 
 
+def exact_ratio(replay_ratio):
+    """The replay ratio as an exact fraction: 0.3333333333333333 (1/3) is 1/3, so that 3e5 env steps owe
+    exactly 1e5 gradient steps and a reset due at 6e5 falls at 600000. A Fraction is returned as it is."""
+    if isinstance(replay_ratio, Fraction):
+        return replay_ratio
+    return Fraction(replay_ratio).limit_denominator(10**6)
+
+
 def num_updates_due(global_step, learning_starts, replay_ratio):
     """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1)."""
-    return max(0, math.floor((global_step - learning_starts) * Fraction(repr(replay_ratio))))
+    return max(0, math.floor((global_step - learning_starts) * exact_ratio(replay_ratio)))
 
 
 def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
@@ -440,7 +556,7 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
     (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
     if reset_interval == 0:
         return 0
-    return math.floor(global_step * num_members * Fraction(repr(replay_ratio)) / reset_interval)
+    return math.floor(global_step * num_members * exact_ratio(replay_ratio) / reset_interval)
 
 
 def oldest_member(num_resets, num_members):
@@ -459,11 +575,11 @@ def reset_member(ens, optimizers, k):
 
 
 @torch.no_grad()
-def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False):
+def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, generator=None):
     """Alg. 1 with Sec. 5's selection: every member proposes a_t^i; the oldest member's critics score
     each proposal (min of its reward twins, its CVaR); one is sampled with p_safe, uniform before the
-    first reset."""
-    sampled, _, mean = ens.act(obs.unsqueeze(0))
+    first reset. Returns the action [A] and the chosen member [1], both on the device."""
+    sampled, _, mean = ens.act(obs.unsqueeze(0), generator)
     proposals = (mean if deterministic else sampled).squeeze(1)  # [N, A]
     if num_resets == 0:
         p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=obs.device)
@@ -471,7 +587,7 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False):
         oldest = oldest_member(num_resets, ens.num_members)
         q = ens.q(obs, proposals, member=oldest).min(dim=0).values
         p_select = safe_selection_probs(q, ens.cvar(obs, proposals, member=oldest), beta, kappa)
-    chosen = torch.multinomial(p_select, 1)
+    chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen].squeeze(0), chosen
 
 
@@ -533,16 +649,28 @@ def actor_alpha_loss(ens, obs, target_entropy):
     ens.critic.requires_grad_(True)
     ens.safety.requires_grad_(True)
     alpha = ens.log_alpha.exp().detach().unsqueeze(-1)
-    lam = F.softplus(ens.lambda_raw).detach().unsqueeze(-1)
+    lam = ens.lagrange.detach().unsqueeze(-1)
     actor_loss = (alpha * log_prob - q + lam * cvar).mean(dim=-1)
     alpha_loss = -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1)
     return actor_loss, alpha_loss
 
 
 def lambda_loss(ens, cvar, budget):
-    """WCSAC's multiplier loss lambda * (d - CVaR(s, a)) on the buffer's (s, a): lambda grows while the
-    CVaR exceeds the per-step budget d and shrinks towards 0 (softplus keeps it >= 0) while under it."""
-    return (F.softplus(ens.lambda_raw).unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
+    """WCSAC's multiplier loss lambda * (d - CVaR(s, a)) on the buffer's (s, a): descending it raises lambda
+    while the CVaR exceeds the per-step budget d and lowers it while under."""
+    return (ens.lagrange.unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
+
+
+def multiplier_step(ens, optimizer, cvar, budget):
+    """One step of the multipliers: Adam on lambda_loss, then projected onto lambda >= 0 (the projected dual
+    ascent of the Lagrangian method, e.g. Stooke et al., ICML 2020). WCSAC's code trains softplus(raw) instead;
+    under budget raw drifts without bound (-24 after 2e5 steps) and lambda then needs ~1e5 steps over budget to
+    come back. Projected, lambda rests at 0 while the constraint holds and rises as soon as it does not."""
+    optimizer.zero_grad(set_to_none=True)
+    lambda_loss(ens, cvar, budget).sum().backward()
+    optimizer.step()
+    with torch.no_grad():
+        ens.lagrange.clamp_(min=0.0)
 
 
 def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
@@ -554,25 +682,29 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
     optimizers["critic"].step()
     optimizers["safety"].step()
     actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy)
-    for name in ["actor", "alpha", "lambda"]:
-        optimizers[name].zero_grad(set_to_none=True)
-    (actor_loss.sum() + alpha_loss.sum() + lambda_loss(ens, cvar, budget).sum()).backward()
-    for name in ["actor", "alpha", "lambda"]:
-        optimizers[name].step()
+    optimizers["actor"].zero_grad(set_to_none=True)
+    optimizers["alpha"].zero_grad(set_to_none=True)
+    (actor_loss.sum() + alpha_loss.sum()).backward()
+    optimizers["actor"].step()
+    optimizers["alpha"].step()
+    multiplier_step(ens, optimizers["lambda"], cvar, budget)
     ens.update_targets(tau)  # target update period 1 (Table 9)
     return torch.stack([qf_loss, qf_value, actor_loss, alpha_loss, qc_loss, cvar.mean(dim=-1)]).detach()
 
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, beta, kappa, num_resets, device, seed, global_step):
-    """The composite agent with mean actions, proposals sampled from p_safe as in training."""
+    """The composite agent with mean actions, proposals sampled from p_safe as in training. Its random
+    draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
+    evaluates never changes the training run."""
+    generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns, costs = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
         done, ret, cost = False, 0.0, 0.0
         while not done:
             action, _ = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device), beta,
-                                         kappa, num_resets, deterministic=True)
+                                         kappa, num_resets, deterministic=True, generator=generator)
             obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
             ret, cost, done = ret + float(reward), cost + float(info.get("cost", 0.0)), terminated or truncated
         returns.append(ret)
@@ -621,20 +753,23 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)  # atomic: the previous checkpoint stays whole until this one is
 
 
-def load_checkpoint(path, ens, optimizers, rb):
+def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
     except FileNotFoundError:
-        sys.exit(f"rde_wcsac.py: error: no checkpoint in {os.path.dirname(path)} (was --checkpoint-interval 0?)")
+        run_dir = os.path.dirname(path)
+        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
+                    if checkpoint_interval == 0 else
+                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
+                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
     except Exception as e:
-        sys.exit(f"rde_wcsac.py: error: cannot read {path}: truncated or corrupt ({type(e).__name__})")
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
     if not isinstance(state, dict) or state.get("script") != "rde_wcsac":
-        sys.exit(f"rde_wcsac.py: error: {path} was not written by rde_wcsac.py")
+        usage_error(f"{path} was not written by rde_wcsac.py")
     if state["num_members"] != ens.num_members:
-        sys.exit(f"rde_wcsac.py: error: {path} holds {state['num_members']} members, the run's config "
-                 f"{ens.num_members}")
+        usage_error(f"{path} holds {state['num_members']} members, the run's config {ens.num_members}")
     try:
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
@@ -643,7 +778,7 @@ def load_checkpoint(path, ens, optimizers, rb):
             n = len(state["buffer"]["data"])
             rb.data[:n], rb.size, rb.pos = state["buffer"]["data"], n, state["buffer"]["pos"]
     except (RuntimeError, KeyError, ValueError) as e:
-        sys.exit(f"rde_wcsac.py: error: {path} does not fit the run's config ({str(e).splitlines()[0]})")
+        usage_error(f"{path} does not fit the run's config ({str(e).splitlines()[0]})")
     random.setstate(state["rng"]["python"])
     np.random.set_state(state["rng"]["numpy"])
     torch.set_rng_state(state["rng"]["torch"])
@@ -652,6 +787,54 @@ def load_checkpoint(path, ens, optimizers, rb):
     return state["loop"]
 
 
+RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
+
+
+def claim_run_dir(run_dir, overwrite):
+    """Never lose a run: a folder that holds another run's logs is refused (one line), unless --overwrite,
+    which removes those logs first. Called before anything is written."""
+    found = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else [])
+                   if f in RUN_FILES or f.startswith("events.out.tfevents."))
+    if found and not overwrite:
+        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
+                    f"--resume {run_dir} to continue that run, or --overwrite to replace it")
+    for f in found:
+        os.remove(os.path.join(run_dir, f))
+    os.makedirs(run_dir, exist_ok=True)
+
+
+def save_model(path, ens, args):
+    torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, path + ".tmp")
+    os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
+
+
+def speed_note(seconds_per_step, steps_left, device, quick_run):
+    """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
+    takes weeks (Table 4's networks: about 0.44 s per gradient step on 2 cores), so there it says so."""
+    seconds = seconds_per_step * steps_left
+    days = int(seconds // 86400)
+    eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600
+           else f"{seconds / 60:.0f} min")
+    note = (f"{1 / seconds_per_step:.1f} env steps/s after the first updates: the remaining {steps_left} steps "
+            f"take about {eta} on the {device.type.upper()}")
+    if device.type == "cpu" and days:
+        note += f"; paper scale needs a GPU (--cuda), or a quick CPU run: {quick_run}"
+    return note
+
+
+def reset_due(ens, optimizers, num_resets, global_step, grad_step, replay_ratio, reset_interval, log, write):
+    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step
+    `global_step`, each written to resets.csv and printed. Returns the number of resets done."""
+    while num_resets < num_resets_due(global_step, reset_interval, ens.num_members, replay_ratio):
+        member = oldest_member(num_resets, ens.num_members)  # theta_k: the member reset longest ago
+        reset_member(ens, optimizers, member)
+        num_resets += 1
+        log.write({"global_step": global_step, "grad_step": grad_step, "member": member})
+        write(f"step {global_step}: reset member {member}")
+    return num_resets
+
+
+QUICK_RUN = "--total-timesteps 200000 --reset-interval 40000"  # what a CPU does in hours
 STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # rows of wcsac_update's result
 
 
@@ -663,27 +846,28 @@ def main(argv=None):
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     run_dir = args.resume or args.log_dir or os.path.join(
-        "runs", f"{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    if not args.resume:
+        claim_run_dir(run_dir, args.overwrite)
     checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
 
     env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     # T of the budget conversion: the time limit (1000 in Safety Gym and the MuJoCo tasks).
     args.episode_length = (env.spec.max_episode_steps if env.spec else None) or 1000
     args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    N = args.num_members
+    args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
+    N, rr = args.num_members, exact_ratio(args.replay_ratio)
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
                    args.alpha_init, args.lambda_init, args.risk_level).to(device)
     optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    target_entropy = -float(act_dim)  # Table 9: entropy constraint -1 (per action dimension, as WCSAC)
     loop = {"global_step": 0, "grad_step": 0, "num_resets": 0, "episode": 0, "stats_sum": torch.zeros(len(STATS), N),
             "stats_count": 0, "chosen_counts": torch.zeros(N, dtype=torch.long), "checkpointed_at": 0, "rows": {},
             "cumulative_cost": 0.0}
     if args.resume:
-        loop = load_checkpoint(checkpoint_path, ens, optimizers, rb)  # before any log is touched
+        loop = load_checkpoint(checkpoint_path, ens, optimizers, rb, args.checkpoint_interval)  # before any log
     else:
-        os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
     rows = loop["rows"]
@@ -698,30 +882,35 @@ def main(argv=None):
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
         writer = SummaryWriter(run_dir, purge_step=loop["global_step"] + 1 if args.resume else None)
-    from tqdm import tqdm
-    bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
-               mininterval=1.0)
     print(f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
           f"budget d={args.cost_budget:.4f}/step, device={device}; "
           f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
-          file=sys.stderr)
+          file=sys.stderr, flush=True)  # on its own line, before the bar
+    from tqdm import tqdm
+    bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
+               mininterval=1.0)
 
     grad_step, num_resets, episode = loop["grad_step"], loop["num_resets"], loop["episode"]
     stats_sum, stats_count = loop["stats_sum"].to(device), loop["stats_count"]
     chosen_counts, checkpointed_at = loop["chosen_counts"], loop["checkpointed_at"]
     cumulative_cost = loop["cumulative_cost"]
+    # A checkpoint holds the agent before the resets of its step (they come after its evaluation): do them now.
+    num_resets = reset_due(ens, optimizers, num_resets, loop["global_step"], grad_step, rr, args.reset_interval,
+                           resets, bar.write)
     obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
     ep_return, ep_cost, ep_length = 0.0, 0.0, 0
-    last_row_time, last_row_step, eval_time = time.time(), loop["global_step"], 0.0
+    last_row_time, last_row_step, eval_time, eval_seconds = time.time(), loop["global_step"], 0.0, 0.0
+    first_update = None  # (time, env step, eval seconds) at this process's first update, for speed_note
     try:
         for global_step in range(loop["global_step"] + 1, args.total_timesteps + 1):
             # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_safe (Sec. 5).
             if global_step <= args.learning_starts:
                 action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
             else:
-                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
-                action_t, chosen = composite_action(ens, obs_t, args.beta, args.kappa, num_resets)
-                action, chosen = action_t.cpu().numpy(), int(chosen)  # the only host sync of a step
+                action_t, chosen = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device),
+                                                    args.beta, args.kappa, num_resets)
+                action = torch.cat([action_t, chosen.to(action_t.dtype)]).cpu().numpy()  # the step's one host sync
+                action, chosen = action[:-1], int(action[-1])
                 chosen_counts[chosen] += 1
             # Alg. 1: execute a_t, store the transition (with its cost) in D.
             next_obs, reward, terminated, truncated, info = env.step(action)
@@ -730,23 +919,20 @@ def main(argv=None):
             obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1
             ep_cost, cumulative_cost = ep_cost + cost, cumulative_cost + cost
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
-            while grad_step < num_updates_due(global_step, args.learning_starts, args.replay_ratio):
+            while grad_step < num_updates_due(global_step, args.learning_starts, rr):
                 stats_sum += wcsac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
-                                          target_entropy, args.cost_budget)
+                                          args.target_entropy, args.cost_budget)
                 stats_count, grad_step = stats_count + 1, grad_step + 1
-            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
-            while num_resets < num_resets_due(global_step, args.reset_interval, N, args.replay_ratio):
-                member = num_resets % N
-                reset_member(ens, optimizers, member)
-                num_resets += 1
-                resets.write({"global_step": global_step, "grad_step": grad_step, "member": member})
-                if writer:
-                    writer.add_scalar("charts/reset_member", member, global_step)
+            if first_update is None and stats_count:
+                first_update = (time.time(), global_step, eval_seconds)
+            elif first_update and global_step == first_update[1] + 100:
+                seconds = time.time() - first_update[0] - (eval_seconds - first_update[2])
+                bar.write(speed_note(seconds / 100, args.total_timesteps - global_step, device, QUICK_RUN))
             episode_ended = terminated or truncated
             if episode_ended:
                 now = time.time()
                 sps = (global_step - last_row_step) / max(now - last_row_time - eval_time, 1e-9)
-                alpha, lam = ens.log_alpha.detach().exp().cpu(), F.softplus(ens.lambda_raw.detach()).cpu()
+                alpha, lam = ens.log_alpha.detach().exp().cpu(), ens.lagrange.detach().cpu()
                 taken = chosen_counts / max(int(chosen_counts.sum()), 1)
                 row = {"global_step": global_step, "grad_step": grad_step, "episodic_return": ep_return,
                        "episodic_cost": ep_cost, "cumulative_cost": cumulative_cost, "episodic_length": ep_length,
@@ -765,14 +951,15 @@ def main(argv=None):
                             writer.add_scalar(f"losses/{name}", row[name], global_step)
                     writer.add_scalar("losses/alpha", float(alpha.mean()), global_step)
                     writer.add_scalar("losses/lambda", float(lam.mean()), global_step)
-                bar.set_postfix(ret=f"{ep_return:.1f}", cost=ep_cost, SPS=f"{sps:.0f}", resets=num_resets,
-                                refresh=False)
+                bar.set_postfix(ret=f"{ep_return:.1f}", cost=ep_cost, resets=num_resets, refresh=False)  # live rate
                 stats_sum.zero_()
                 stats_count, eval_time, last_row_time, last_row_step = 0, 0.0, now, global_step
                 chosen_counts.zero_()
                 episode += 1
                 obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
                 ep_return, ep_cost, ep_length = 0.0, 0.0, 0
+            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
+            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
             if global_step % args.eval_interval == 0 or global_step == args.total_timesteps:
                 start = time.time()
                 mean, std, cost_mean, cost_std = evaluate(ens, eval_env, args.eval_episodes, args.beta, args.kappa,
@@ -784,6 +971,7 @@ def main(argv=None):
                     writer.add_scalar("eval/episodic_cost", cost_mean, global_step)
                 bar.write(f"step {global_step}: eval return {mean:.2f} +- {std:.2f}, cost {cost_mean:.1f}")
                 eval_time += time.time() - start
+                eval_seconds += time.time() - start
             # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
             if (episode_ended and args.checkpoint_interval
                     and global_step // args.checkpoint_interval > checkpointed_at // args.checkpoint_interval):
@@ -794,6 +982,11 @@ def main(argv=None):
                     "checkpointed_at": checkpointed_at, "cumulative_cost": cumulative_cost,
                     "rows": {"progress": progress.rows, "evals": evals.rows, "resets": resets.rows}},
                     args.checkpoint_buffer == "yes")
+            if global_step == args.total_timesteps and args.save_model:
+                save_model(os.path.join(run_dir, "model.pt"), ens, args)
+            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
+            num_resets = reset_due(ens, optimizers, num_resets, global_step, grad_step, rr, args.reset_interval,
+                                   resets, bar.write)
             bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {run_dir}", file=sys.stderr)
@@ -802,10 +995,6 @@ def main(argv=None):
         bar.close()
         if writer:
             writer.close()
-    if args.save_model:
-        tmp = os.path.join(run_dir, "model.pt.tmp")
-        torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, tmp)
-        os.replace(tmp, os.path.join(run_dir, "model.pt"))  # atomic: never a half-written model.pt
     env.close()
     eval_env.close()
     return run_dir

@@ -21,7 +21,7 @@ TINY = {
     "rde_dqn": ["--env", "CartPole-v1", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "200",
                 "--eval-episodes", "1", "--eval-interval", "300", "--reset-interval", "500", "--no-progress-bar",
                 "--checkpoint-interval", "400"],
-    "rde_wcsac": ["--env", "SafetyPendulumVelocity", "--hidden-size", "16", "--batch-size", "32", "--learning-starts",
+    "rde_wcsac": ["--env", "PendulumSpeedLimit", "--hidden-size", "16", "--batch-size", "32", "--learning-starts",
                   "200", "--eval-episodes", "1", "--eval-interval", "300", "--reset-interval", "500",
                   "--no-progress-bar", "--checkpoint-interval", "400"],
 }
@@ -76,6 +76,34 @@ def test_run_killed_after_a_checkpoint_resumes_to_the_same_logs(reference, tmp_p
     r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
     assert r.returncode == 0, r.stderr
     assert logs(run_dir) == logs(ref_dir)
+
+
+def test_a_checkpoint_at_a_reset_step_holds_the_agent_before_the_reset_and_resumes_to_the_same_logs(reference,
+                                                                                                    tmp_path,
+                                                                                                    monkeypatch):
+    """A checkpoint is written before the resets of its step (as the evaluation is): the resumed run must do
+    those resets first. With a reset at every step (T_reset = 2, N = 2), every checkpoint falls on a reset."""
+    script, _ = reference
+    R = load(script)
+    flags = TINY[script] + ["--total-timesteps", "900", "--reset-interval", "2"]
+    whole, stopped = str(tmp_path / "whole"), str(tmp_path / "stopped")
+    R.main(flags + ["--log-dir", whole])
+    save, steps = R.save_checkpoint, []
+
+    def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
+        steps.append(loop["global_step"])
+        if len(steps) == 2:
+            raise KeyboardInterrupt
+        save(path, ens, optimizers, rb, loop, with_buffer)
+    monkeypatch.setattr(R, "save_checkpoint", stopped_at_the_second)
+    with pytest.raises(SystemExit):
+        R.main(flags + ["--log-dir", stopped])
+    monkeypatch.undo()
+    state = torch.load(os.path.join(stopped, "checkpoint.pt"), weights_only=False)
+    assert state["loop"]["global_step"] == steps[0] and state["loop"]["num_resets"] == steps[0] - 1
+    R.main(["--resume", stopped, "--no-progress-bar"])
+    assert logs(stopped) == logs(whole)
+    assert [int(r["global_step"]) for r in read_csv(os.path.join(whole, "resets.csv"))] == list(range(1, 901))
 
 
 def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(reference, tmp_path):

@@ -110,6 +110,21 @@ def test_updates_per_env_step(R, rr, steps, expected):
     assert max(per_step) - min(per_step) <= 1  # spread evenly, e.g. RR 0.5 = one update every 2 steps
 
 
+@pytest.mark.parametrize("rr", [1 / 3, 2 / 3, 0.1, 0.7, "1/3"])
+def test_any_rational_replay_ratio_is_exact(R, rr):
+    """1/3 given as the float 0.333...: 3e5 env steps owe exactly 1e5 gradient steps (not 99,999), and a reset due
+    at 6e5 (N = 1, T_reset = 2e5 gradient steps) falls at step 600000, not 600001."""
+    from fractions import Fraction
+    exact = Fraction(rr) if isinstance(rr, str) else Fraction(rr).limit_denominator(1000)
+    rr = float(Fraction(rr)) if isinstance(rr, str) else rr
+    assert R.exact_ratio(rr) == exact
+    for steps in (3, 30, 300_000, 1_000_000):
+        assert R.num_updates_due(steps, 0, rr) == math.floor(steps * exact)
+    if exact == Fraction(1, 3):
+        assert R.num_updates_due(300_000, 0, rr) == 100_000
+        assert R.num_resets_due(599_999, 200_000, 1, rr) == 0 and R.num_resets_due(600_000, 200_000, 1, rr) == 1
+
+
 def test_oldest_member_is_the_one_after_the_last_reset(R):
     N = 3
     resets = reset_steps(R, 1000, 300, N, 1.0)
@@ -161,9 +176,29 @@ def test_ensemble_adam_reset_member_is_a_fresh_adam_for_that_member_only(R):
     assert not torch.allclose((w[0] - old[0]).abs(), torch.full((6,), 1e-2), rtol=1e-2)
 
 
+def test_ensemble_adam_state_follows_its_parameters_device_after_a_load(R):
+    """A checkpoint is loaded on the CPU; torch's load_state_dict moves Adam's moments to the parameters' device
+    but leaves 'step' behind, and a CUDA run's first step after --resume then fails. Loaded into parameters on
+    another device (meta: no GPU needed), every state tensor must be on that device."""
+    w = torch.randn(2, 3, 4, requires_grad=True)
+    opt = R.EnsembleAdam([w], lr=1e-3)
+    w.sin().sum().backward()
+    opt.step()
+    saved = opt.state_dict()
+    moved = torch.empty(2, 3, 4, device="meta", requires_grad=True)
+    loaded = R.EnsembleAdam([moved], lr=1e-3)
+    loaded.load_state_dict(saved)
+    state = loaded.state[moved]
+    assert set(state) == {"step", "exp_avg", "exp_avg_sq"}
+    assert all(value.device == moved.device for value in state.values()), {k: v.device for k, v in state.items()}
+    assert state["step"].dtype == torch.float64  # exact counts survive the move
+
+
 # ----------------------------------------------------------------------------- the copies stay copies
-@pytest.mark.parametrize("name", ["Parser", "EnsembleAdam", "selection_probs", "num_updates_due", "num_resets_due",
-                                  "oldest_member", "CSVLog"])
+@pytest.mark.parametrize("name", ["Parser", "usage_error", "integer", "ratio", "method_name", "did_you_mean",
+                                  "EnsembleAdam", "selection_probs", "exact_ratio", "num_updates_due",
+                                  "num_resets_due", "oldest_member", "CSVLog", "claim_run_dir", "save_model",
+                                  "speed_note"])
 def test_the_shared_pieces_are_the_same_in_every_script(name):
     """The single-file style repeats these in each script; a fix made in one copy must reach the others."""
     import inspect

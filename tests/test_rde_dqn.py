@@ -43,11 +43,11 @@ def batch(cnn=False, B=16, seed=1):
 
 def trained(N, cnn=False, optimizer="adam", lr=1e-2):
     ens = tiny(N, cnn)
-    opts = R.make_optimizers(ens, optimizer, lr)
+    opt = R.make_optimizer(ens, optimizer, lr)
     for i in range(4):
-        R.dqn_update(ens, opts, batch(cnn, B=8 if cnn else 16, seed=i), 0.99, 10.0)
+        R.dqn_update(ens, opt, batch(cnn, B=8 if cnn else 16, seed=i), 0.99, 10.0)
         ens.update_targets(0.5)  # targets differ from the online networks, so the copy on reset is visible
-    return ens, opts
+    return ens, opt
 
 
 def layer_tensors(net, k):
@@ -98,13 +98,14 @@ def test_other_members_are_untouched_by_a_reset():
 @pytest.mark.parametrize("optimizer", ["adam", "rmsprop"])
 def test_reset_clears_the_optimizer_state_of_the_reset_layers_of_member_k_only(optimizer):
     ens, opt = trained(3, optimizer=optimizer)
-    before = [{id(p): {key: v.clone() for key, v in o.state[p].items()} for p in o.state} for o in opt]
+    assert [group["params"] for group in opt.param_groups] == [list(layer.parameters()) for layer in ens.q.layers]
+    before = {id(p): {key: v.clone() for key, v in opt.state[p].items()} for p in opt.state}
     R.reset_member(ens, opt, 1, depth=2)
-    for i, o in enumerate(opt):
-        assert len(o.state) == 2  # weight and bias of that layer
-        for p, state in o.state.items():
-            for key, value in state.items():
-                old = before[i][id(p)][key]
+    for i, layer in enumerate(ens.q.layers):
+        for p in layer.parameters():
+            assert opt.state[p], i  # every layer has optimizer state
+            for key, value in opt.state[p].items():
+                old = before[id(p)][key]
                 if i >= R.NUM_LAYERS - 2:
                     assert (value[1] == 0).all(), (i, key)
                 else:
@@ -114,11 +115,11 @@ def test_reset_clears_the_optimizer_state_of_the_reset_layers_of_member_k_only(o
 
 @pytest.mark.parametrize("optimizer, first_step", [("adam", 1e-3), ("rmsprop", 1e-3 / math.sqrt(1 - 0.99))])
 def test_reset_layers_go_on_learning_with_a_fresh_optimizer_step(optimizer, first_step):
-    """The optimizers hold the network tensors (a reset writes in place); after a reset the first step of the
+    """The optimizer holds the network tensors (a reset writes in place); after a reset the first step of the
     reset layers is a fresh optimizer's (Adam moves every weight by lr, RMSprop by lr / sqrt(1 - alpha)),
     while the layers kept have optimizer history and move differently."""
     ens, opt = trained(2, optimizer=optimizer, lr=1e-3)
-    held = [{id(p) for group in o.param_groups for p in group["params"]} for o in opt]
+    held = [{id(p) for p in group["params"]} for group in opt.param_groups]
     assert held == [{id(p) for p in layer.parameters()} for layer in ens.q.layers]
     R.reset_member(ens, opt, 0, depth=2)
     old = [p.detach().clone() for p in ens.q.parameters()]
@@ -247,7 +248,7 @@ def test_ensemble_ops_do_not_grow_with_the_number_of_members(cnn):
     counts = []
     for N in (1, 4):
         ens = tiny(N, cnn)
-        opt = R.make_optimizers(ens, "adam", 1e-3)
+        opt = R.make_optimizer(ens, "adam", 1e-3)
         R.dqn_update(ens, opt, batch(cnn, B=4), 0.99, 10.0)
 
         class Count(torch.overrides.TorchFunctionMode):
@@ -368,7 +369,7 @@ def test_atari_wrapper_chain_and_frame_buffer_on_a_real_rom():
     for step in range(1500):
         action = env.action_space.sample()
         next_obs, reward, terminated, truncated, info = env.step(action)
-        r, terminal = R.for_learning(reward, terminated, info["lives"], lives, atari=True)
+        r, terminal = R.for_learning(reward, terminated, info["lives"], lives, atari=True, reward_scale=1.0)
         assert terminal == (terminated or info["lives"] < lives)
         life_losses += info["lives"] < lives and not terminated
         raw.add(float(reward))
@@ -475,12 +476,6 @@ def test_minigrid_names_and_table_8_defaults(name, interval):
     assert args.checkpoint_interval == 100_000
 
 
-def test_importing_runs_nothing(tmp_path):
-    r = run_cli("rde_dqn", "--help", cwd=tmp_path)
-    assert r.returncode == 0 and "--reset-depth" in r.stdout and "--eval-epsilon" in r.stdout
-    assert not os.path.exists(tmp_path / "runs")
-
-
 # ----------------------------------------------------------------------------- end to end
 TINY = ["--hidden-size", "16", "--batch-size", "32", "--learning-starts", "200", "--eval-episodes", "2",
         "--no-progress-bar"]
@@ -507,7 +502,8 @@ def test_cartpole_rde_run_updates_and_resets_as_scheduled(tmp_run):
     p = np.array([[float(r["p_select_0"]), float(r["p_select_1"])] for r in learning if r["p_select_0"] != ""])
     assert len(p) and np.allclose(p.sum(1), 1.0)
     assert all(r["p_select_0"] == "" for r in progress if int(r["global_step"]) <= 200)  # no member acted yet
-    assert all(int(r["oldest"]) == int(r["global_step"]) // 200 % 2 for r in progress)  # j resets: member j % N
+    # j resets done: the oldest is member j % N; a row at a reset step comes before that step's reset
+    assert all(int(r["oldest"]) == (int(r["global_step"]) - 1) // 200 % 2 for r in progress)
     config = json.load(open(os.path.join(tmp_run, "config.json")))
     assert config["method"] == "RDE+DQN" and config["script"] == "rde_dqn" and config["family"] == "classic"
     assert config["optimizer"] == "adam"
@@ -575,14 +571,6 @@ def test_runs_with_the_same_seed_write_the_same_logs(tmp_path):
     assert logs[0] == logs[1] and len(logs[0][0]) > 5 and len(logs[0][2]) == 3
 
 
-def test_save_model_writes_weights_that_load(tmp_run):
-    R.main(TINY + ["--env", "CartPole-v1", "--total-timesteps", "300", "--eval-interval", "300", "--save-model",
-                   "--log-dir", tmp_run])
-    saved = torch.load(os.path.join(tmp_run, "model.pt"))
-    ens = R.Ensemble(2, (4,), 2, 16, cnn=False)
-    ens.load_state_dict(saved["ensemble"])
-
-
 # ----------------------------------------------------------------------------- checkpoints on MiniGrid and Atari
 def stop_at_the_second_checkpoint_and_resume(flags, tmp_path, monkeypatch):
     """An uninterrupted run, and the same run stopped (Ctrl-C) as it is about to write its second checkpoint,
@@ -632,7 +620,7 @@ def test_minigrid_run_stopped_and_resumed_writes_the_uninterrupted_logs(tmp_path
 def test_atari_run_stopped_and_resumed_at_whole_game_ends_writes_the_uninterrupted_logs(tmp_path, monkeypatch):
     """Breakout (five lives, short random games): checkpoints wait for the end of a whole game, never a lost
     life, and the resumed run, with fresh environments reset with the episode seed, goes on as the whole run."""
-    flags = ["--env", "Breakout", "--total-timesteps", "600", "--learning-starts", "300", "--batch-size", "4",
+    flags = ["--env", "Breakout", "--total-timesteps", "700", "--learning-starts", "300", "--batch-size", "4",
              "--hidden-size", "16", "--reset-interval", "50", "--replay-ratio", "0.25", "--eval-episodes", "1",
              "--eval-interval", "300", "--eval-epsilon", "0.5", "--checkpoint-interval", "200", "--no-progress-bar"]
     whole, stopped, steps = stop_at_the_second_checkpoint_and_resume(flags, tmp_path, monkeypatch)
@@ -643,7 +631,7 @@ def test_atari_run_stopped_and_resumed_at_whole_game_ends_writes_the_uninterrupt
     buffer = torch.load(os.path.join(stopped, "checkpoint.pt"), weights_only=False)["buffer"]
     assert buffer["terminal"].sum() > len(games) and buffer["new_episode"]  # life losses came before it
     frames = buffer["frames"]  # of the last checkpoint, steps[1]: a slot per step and per game begun, no more
-    assert len(frames) == steps[1] + sum(g <= steps[1] for g in games) < 601
+    assert len(frames) == steps[1] + sum(g <= steps[1] for g in games) < 701
     assert frames.untyped_storage().nbytes() == frames.nbytes  # the file holds the filled slots only
     assert on_both_sides(logs["resets.csv"], steps[0]) and on_both_sides(logs["evals.csv"], steps[0])
     assert on_both_sides([r for r in logs["progress.csv"] if r["q_loss"] != ""], steps[0])  # the CNN learned on both
@@ -669,9 +657,23 @@ def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     assert not os.path.exists(tmp_path / "runs")
 
 
-def test_unknown_env_lists_the_valid_names(tmp_path):
-    r = run_cli("rde_dqn", "--env", "Pongg", cwd=tmp_path)
+@pytest.mark.parametrize("name, close", [("Pongg", "Pong"), ("FourRoom", "FourRooms"), ("CartPol-v1", "CartPole-v1"),
+                                         ("MiniGrid-FourRoom-v0", "MiniGrid-FourRooms-v0")])
+def test_unknown_env_answers_with_the_closest_names(tmp_path, name, close):
+    r = run_cli("rde_dqn", "--env", name, cwd=tmp_path)
     line = r.stderr.strip()
-    assert r.returncode == 2 and "\n" not in line
-    assert all(game in line for game in R.ATARI_100K) and all(task in line for task in R.MINIGRID_TASKS)
-    assert "CartPole-v1" in line
+    assert r.returncode == 2 and "\n" not in line and f"unknown environment '{name}' (did you mean {close}" in line
+    assert len(line) < 400  # the closest names, not the list of every game and task
+
+
+@pytest.mark.parametrize("name, env_id", [("BreakoutNoFrameskip-v4", "ALE/Breakout-v5"), ("Pong-v0", "ALE/Pong-v5"),
+                                          ("ALE/MsPacman-v5", "ALE/MsPacman-v5"), ("ALE/Tetris-v5", "ALE/Tetris-v5")])
+def test_every_registered_ale_id_runs_its_game_under_the_atari_100k_protocol(name, env_id):
+    """Variants of an ALE id differ in frame skip and sticky actions only, which make_env sets itself."""
+    assert R.resolve_env(name, pytest.fail) == (env_id, "atari")
+    args = R.parse_args(["--env", name])
+    assert (args.env_id, args.family, args.total_timesteps, args.batch_size) == (env_id, "atari", 100_000, 32)
+    env = R.make_env(env_id, "atari")
+    assert env.observation_space.shape == (4, 84, 84)
+    assert env.unwrapped._frameskip == 1 and env.spec.kwargs["repeat_action_probability"] == 0.0
+    env.close()

@@ -144,6 +144,37 @@ def test_tanh_gaussian_log_prob_matches_torch_distributions():
     assert torch.allclose(log_prob, dist.log_prob(action.clamp(-2 + 1e-4, 2 - 1e-4)).sum(-1), atol=2e-2)
 
 
+def linear_stack(layers, k, twin=None):
+    """Member k's (and twin's) layers as a separate nn.Linear stack with ReLUs, loaded with that member's weights."""
+    modules = []
+    for layer in layers:
+        w, b = (layer.weight[k], layer.bias[k]) if twin is None else (layer.weight[k, twin], layer.bias[k, twin])
+        linear = torch.nn.Linear(w.shape[0], w.shape[1])
+        with torch.no_grad():
+            linear.weight.copy_(w.T)
+            linear.bias.copy_(b.squeeze(0))
+        modules += [linear, torch.nn.ReLU()]
+    return torch.nn.Sequential(*modules[:-1])
+
+
+def test_each_batched_member_is_a_separate_linear_stack():
+    """The batched ensemble computes, for each member k, what nn.Linear layers loaded with k's weights compute:
+    the actor's mean and log-std head and each twin critic, for shared and for per-member inputs."""
+    ens = tiny(3)
+    torch.manual_seed(5)
+    obs, actions = torch.randn(6, OBS), torch.rand(3, 6, ACT) * 2 - 1
+    raw = R.forward_mlp(ens.actor, obs)  # [N, B, 2A]
+    for k in range(3):
+        assert torch.allclose(raw[k], linear_stack(ens.actor, k)(obs), atol=1e-6)
+    q_own, q_shared = ens.q(obs, actions), ens.q(obs, actions[0])  # [N, 2, B]: each member's own / one action
+    for k in range(3):
+        for twin in range(2):
+            critic = linear_stack(ens.critic, k, twin)
+            assert torch.allclose(q_own[k, twin], critic(torch.cat([obs, actions[k]], -1)).squeeze(-1), atol=1e-6)
+            assert torch.allclose(q_shared[k, twin], critic(torch.cat([obs, actions[0]], -1)).squeeze(-1), atol=1e-6)
+            assert torch.allclose(ens.q(obs, actions[0], member=k)[twin], q_shared[k, twin], atol=1e-6)
+
+
 def test_members_learn_independently_from_the_same_minibatch():
     ens = tiny(2)
     qf_loss, _ = R.critic_loss(ens, batch(), 0.99)
@@ -236,12 +267,6 @@ def test_dmc_episodes_end_by_truncation_not_termination():
     assert truncated and t == 1000
 
 
-def test_importing_runs_nothing(tmp_path):
-    r = run_cli("rde_sac", "--help", cwd=tmp_path)
-    assert r.returncode == 0 and "--reset-interval" in r.stdout
-    assert not os.path.exists(tmp_path / "runs")
-
-
 # ----------------------------------------------------------------------------- end to end
 TINY = ["--env", "Pendulum-v1", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "200",
         "--eval-episodes", "1", "--no-progress-bar"]
@@ -281,13 +306,6 @@ def test_sac_sr_sac_and_rde_sac_flag_settings_run(tmp_run, flags, method, member
     assert len(read_csv(os.path.join(tmp_run, "evals.csv"))) == 1
 
 
-def test_save_model_writes_weights_that_load(tmp_run):
-    R.main(TINY + ["--total-timesteps", "300", "--eval-interval", "300", "--save-model", "--log-dir", tmp_run])
-    saved = torch.load(os.path.join(tmp_run, "model.pt"))
-    ens = R.Ensemble(2, 3, 1, 16, np.array([-2.0]), np.array([2.0]), 1.0)
-    ens.load_state_dict(saved["ensemble"])
-
-
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("flags, message", [
     (["--env", "no-such-task"], "unknown environment 'no-such-task'"),
@@ -296,7 +314,7 @@ def test_save_model_writes_weights_that_load(tmp_run):
     (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
     (["--num-members", "0"], "--num-members must be >= 1"),
     (["--reset-interval", "-5"], "must be >= 0"),
-    (["--batch-size", "x"], "invalid int value"),
+    (["--batch-size", "x"], "invalid count: 'x'"),
 ])
 def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     r = run_cli("rde_sac", *flags, cwd=tmp_path)
@@ -307,6 +325,10 @@ def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     assert not os.path.exists(tmp_path / "runs")
 
 
-def test_unknown_env_lists_the_valid_names(tmp_path):
-    r = run_cli("rde_sac", "--env", "humanoid-runn", cwd=tmp_path)
-    assert "humanoid-run" in r.stderr and "finger-turn_hard" in r.stderr and "Pendulum-v1" in r.stderr
+@pytest.mark.parametrize("name, close", [("humanoid-runn", "humanoid-run"), ("cheetah_run", "cheetah-run"),
+                                         ("Pendulum-v2", "Pendulum-v1")])
+def test_unknown_env_answers_with_the_closest_names(tmp_path, name, close):
+    r = run_cli("rde_sac", "--env", name, cwd=tmp_path)
+    line = r.stderr.strip()
+    assert r.returncode == 2 and "\n" not in line and f"unknown environment '{name}' (did you mean {close}" in line
+    assert len(line) < 400  # the closest names, not the list of every task

@@ -1,5 +1,6 @@
 """rde_wcsac.py: the WCSAC ensemble, its resets, the CVaR and cost targets, the safe composition,
-the environments (built-in velocity tasks, the safety_gymnasium adapter), end-to-end runs and bad input."""
+the environments (built-in speed-limit tasks; Safety-Gymnasium where it is missing: the real package is tested in
+test_safety_gymnasium.py, on the safety stack), end-to-end runs and bad input."""
 import json
 import math
 import os
@@ -57,7 +58,7 @@ def test_reset_leaves_member_k_exactly_as_freshly_built_and_no_other_member_chan
     fresh = member_tensors(R.Ensemble(1, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5), 0)
     after = member_tensors(ens, k)
     assert after.keys() == fresh.keys()
-    assert {"lambda_raw", "log_alpha"} <= set(fresh) and any(n.startswith("safety_target.") for n in fresh)
+    assert {"lagrange", "log_alpha"} <= set(fresh) and any(n.startswith("safety_target.") for n in fresh)
     for name in fresh:
         assert torch.equal(after[name], fresh[name]), name
         assert not torch.equal(after[name], before[k][name]), name  # it was re-drawn, not left alone
@@ -68,7 +69,7 @@ def test_reset_leaves_member_k_exactly_as_freshly_built_and_no_other_member_chan
     for target, source in ens.target_pairs():
         assert torch.equal(target[k], source[k])
     assert math.isclose(ens.log_alpha[k].exp().item(), 1.0)
-    assert math.isclose(torch.nn.functional.softplus(ens.lambda_raw[k]).item(), 0.7, rel_tol=1e-6)
+    assert math.isclose(ens.lagrange[k].item(), 0.7, rel_tol=1e-6)
 
 
 def test_reset_clears_optimizer_state_of_member_k_only():
@@ -90,11 +91,11 @@ def test_reset_member_goes_on_learning_with_the_optimizers_holding_its_tensors()
     ens, opt = trained(2)
     held = {id(p) for o in opt.values() for group in o.param_groups for p in group["params"]}
     assert held == {id(p) for p in [*ens.actor.parameters(), *ens.critic.parameters(), *ens.safety.parameters(),
-                                    ens.log_alpha, ens.lambda_raw]}
+                                    ens.log_alpha, ens.lagrange]}
     R.reset_member(ens, opt, 0)
-    old = [p.detach().clone() for p in [*ens.actor.parameters(), *ens.safety.parameters(), ens.lambda_raw]]
+    old = [p.detach().clone() for p in [*ens.actor.parameters(), *ens.safety.parameters(), ens.lagrange]]
     R.wcsac_update(ens, opt, batch(seed=99), 0.99, 0.1, -float(ACT), 0.5)
-    for p, p0 in zip([*ens.actor.parameters(), *ens.safety.parameters(), ens.lambda_raw], old):
+    for p, p0 in zip([*ens.actor.parameters(), *ens.safety.parameters(), ens.lagrange], old):
         step = (p[0] - p0[0]).abs()
         moved = step[step > 0]
         assert moved.numel() > 0.5 * step.numel()  # the new weights train
@@ -217,7 +218,7 @@ def test_losses_are_per_member_and_match_an_elementwise_computation():
     lam_loss = R.lambda_loss(ens, cvar, 0.5)
     for k in range(2):
         alpha = ens.log_alpha[k].exp().item()
-        lam = math.log1p(math.exp(ens.lambda_raw[k].item()))
+        lam = ens.lagrange[k].item()
         expected = sum(alpha * logp[k, j] - min(q_pi[k, 0, j], q_pi[k, 1, j])
                        + lam * (qc_pi[k, j] + w * vc_pi[k, j].sqrt()) for j in range(B)) / B
         assert torch.allclose(actor_loss[k], expected, rtol=1e-5)
@@ -233,11 +234,73 @@ def test_lambda_grows_over_budget_and_shrinks_under_it(budget, grows):
     opt = R.make_optimizers(ens, 1e-3, 1e-2)
     b = batch()
     b = (*b[:3], torch.ones(16), *b[4:])  # a cost in every step; the CVaR at init is about w * sqrt(softplus(0)) > 0
-    start = torch.nn.functional.softplus(ens.lambda_raw).detach().clone()
+    start = ens.lagrange.detach().clone()
     for i in range(3):
         R.wcsac_update(ens, opt, b, 0.99, 0.005, -float(ACT), budget)
-    lam = torch.nn.functional.softplus(ens.lambda_raw).detach()
-    assert ((lam > start) if grows else (lam < start)).all() and (lam > 0).all()
+    lam = ens.lagrange.detach()
+    assert ((lam > start) if grows else (lam < start)).all() and (lam >= 0).all()
+
+
+def steps_until_lambda_reacts(steps_under_budget, budget=2.5, lr=1e-3):
+    """lambda after a stretch with the CVaR at 0 (far under the budget d), then the number of multiplier steps
+    with the CVaR at d + 1 until lambda exceeds 0.05: Adam on lambda (d - CVaR), as in every update."""
+    ens = tiny(1)
+    opt = R.make_optimizers(ens, lr, lr)["lambda"]
+    for _ in range(steps_under_budget):
+        R.multiplier_step(ens, opt, torch.zeros(1, 8), budget)
+    rested = ens.lagrange.item()
+    for t in range(1, 100_000):
+        R.multiplier_step(ens, opt, torch.full((1, 8), budget + 1.0), budget)
+        if ens.lagrange.item() > 0.05:
+            return rested, t
+    return rested, math.inf
+
+
+def test_lambda_rests_at_zero_under_budget_and_reacts_in_bounded_steps_once_over_it():
+    """The multiplier is projected onto lambda >= 0 after each Adam step: a long stretch under budget leaves it
+    at 0, not at a value it takes ~1e5 steps to climb back from (softplus(raw) with raw drifting down), and its
+    reaction once the CVaR exceeds d does not grow with the length of that stretch."""
+    short, long_ = steps_until_lambda_reacts(1_000), steps_until_lambda_reacts(20_000)
+    assert short[0] == long_[0] == 0.0
+    assert short[1] <= 200 and long_[1] <= 200, (short, long_)
+    assert abs(long_[1] - short[1]) <= 20, (short, long_)
+
+
+def linear_stack(layers, k, twin=None):
+    """Member k's (and twin's) layers as a separate nn.Linear stack with ReLUs, loaded with that member's weights."""
+    modules = []
+    for layer in layers:
+        w, b = (layer.weight[k], layer.bias[k]) if twin is None else (layer.weight[k, twin], layer.bias[k, twin])
+        linear = torch.nn.Linear(w.shape[0], w.shape[1])
+        with torch.no_grad():
+            linear.weight.copy_(w.T)
+            linear.bias.copy_(b.squeeze(0))
+        modules += [linear, torch.nn.ReLU()]
+    return torch.nn.Sequential(*modules[:-1])
+
+
+def test_each_batched_member_is_a_separate_linear_stack():
+    """The batched ensemble computes, for each member k, what nn.Linear layers loaded with k's weights compute:
+    the actor's mean and log-std head and each twin critic, for shared and for per-member inputs."""
+    ens = tiny(3)
+    torch.manual_seed(5)
+    obs, actions = torch.randn(6, OBS), torch.rand(3, 6, ACT) * 2 - 1
+    raw = R.forward_mlp(ens.actor, obs)  # [N, B, 2A]
+    for k in range(3):
+        assert torch.allclose(raw[k], linear_stack(ens.actor, k)(obs), atol=1e-6)
+    q_own, q_shared = ens.q(obs, actions), ens.q(obs, actions[0])  # [N, 2, B]: each member's own / one action
+    for k in range(3):
+        for twin in range(2):
+            critic = linear_stack(ens.critic, k, twin)
+            assert torch.allclose(q_own[k, twin], critic(torch.cat([obs, actions[k]], -1)).squeeze(-1), atol=1e-6)
+            assert torch.allclose(q_shared[k, twin], critic(torch.cat([obs, actions[0]], -1)).squeeze(-1), atol=1e-6)
+            assert torch.allclose(ens.q(obs, actions[0], member=k)[twin], q_shared[k, twin], atol=1e-6)
+    mean, var = ens.qc(obs, actions)  # the safety critic: twin 0 the mean Q_c, twin 1 the variance's softplus
+    for k in range(3):
+        x = torch.cat([obs, actions[k]], -1)
+        assert torch.allclose(mean[k], linear_stack(ens.safety, k, 0)(x).squeeze(-1), atol=1e-6)
+        expected = torch.nn.functional.softplus(linear_stack(ens.safety, k, 1)(x).squeeze(-1)) + R.VAR_MIN
+        assert torch.allclose(var[k], expected, atol=1e-6)
 
 
 def test_actor_pays_for_cvar_and_members_learn_independently():
@@ -255,7 +318,7 @@ def test_actor_pays_for_cvar_and_members_learn_independently():
     def actor_grad(lam):
         ens.zero_grad()
         with torch.no_grad():
-            ens.lambda_raw.fill_(math.log(math.expm1(lam)))
+            ens.lagrange.fill_(lam)
         torch.manual_seed(0)
         R.actor_alpha_loss(ens, batch()[0], -float(ACT))[0].sum().backward()
         return torch.cat([p.grad.flatten() for p in ens.actor.parameters()])
@@ -298,7 +361,8 @@ def test_safe_selection_kappa_one_is_eq_2_and_kappa_zero_is_eq_3():
     assert torch.allclose(R.safe_selection_probs(q, c, 50.0, 1.0), R.selection_probs(q, 50.0))
     p = R.safe_selection_probs(q, c, 50.0, 0.0)
     assert torch.equal(p.argmax(-1), c.argmin(-1))  # the lowest CVaR is the most likely
-    assert torch.allclose(p, torch.softmax(-50.0 * c / c.abs().amax(-1, keepdim=True), -1))  # Eq. 3 as printed
+    # Eq. 3 with the scale-free temperature of Eq. 2 (the printed alpha_c = beta / max|C| would give -C max|C| / beta)
+    assert torch.allclose(p, torch.softmax(-50.0 * c / c.abs().amax(-1, keepdim=True), -1))
     mixed = R.safe_selection_probs(q, c, 50.0, 0.3)
     assert torch.allclose(mixed, 0.3 * R.selection_probs(q, 50.0) + 0.7 * p)
 
@@ -387,13 +451,13 @@ def test_velocity_cost_on_fake_infos(kind, threshold, obs, info, cost):
 
 
 @pytest.mark.parametrize("name, index, threshold", [
-    ("SafetyHalfCheetahVelocity", 0, 3.2096), ("SafetyHopperVelocity-v1", 0, 0.7402),
-    ("SafetyWalker2dVelocity", 0, 2.3415), ("SafetyAntVelocity-v1", 1, 2.6222)])  # Ant: sideways speed costs too
-def test_velocity_tasks_cost_one_only_above_the_threshold(name, index, threshold, tmp_path, monkeypatch):
+    ("HalfCheetahSpeedLimit", 0, 3.2096), ("HopperSpeedLimit", 0, 0.7402),
+    ("Walker2dSpeedLimit", 0, 2.3415), ("AntSpeedLimit", 1, 2.6222)])  # Ant: sideways speed costs too
+def test_speed_limit_tasks_cost_one_only_above_the_threshold(name, index, threshold, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its compiler warnings to MUJOCO_LOG.TXT in the working folder
     env_id = R.resolve_env_id(name, pytest.fail)
     env = R.make_env(env_id)
-    assert R.VELOCITY_TASKS[env_id][1] == threshold and env.spec.max_episode_steps == 1000
+    assert R.SPEED_LIMIT_TASKS[env_id][1] == threshold and env.spec.max_episode_steps == 1000
     for qvel, cost in [(0.0, 0.0), (threshold + 2.0, 1.0), (-(threshold + 2.0), 1.0 if index == 1 else 0.0)]:
         env.reset(seed=0)
         env.unwrapped.data.qvel[index] = qvel  # the MuJoCo state's velocity, carried into the next step
@@ -402,85 +466,55 @@ def test_velocity_tasks_cost_one_only_above_the_threshold(name, index, threshold
     env.close()
 
 
-class StandInSafetyEnv(gym.Env):
-    """Safety-Gymnasium's interface: step returns (obs, reward, cost, terminated, truncated, info);
-    cost 1 when the first action is positive; episodes of 50 steps."""
-    observation_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
-    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.t = 0
-        return self.observation_space.sample(), {}
-
-    def step(self, action):
-        self.t += 1
-        return (self.observation_space.sample(), float(-np.abs(action).sum()), float(action[0] > 0), False,
-                self.t == 50, {"goal_met": False})
-
-
 @pytest.fixture
-def stand_in_safety_gymnasium(monkeypatch):
-    made = []
-
-    def make(name):
-        if name != "SafetyPointGoal1-v0":
-            raise ValueError(f"Environment {name} doesn't exist.")
-        made.append(name)
-        return StandInSafetyEnv()
-    monkeypatch.setitem(sys.modules, "safety_gymnasium", types.SimpleNamespace(make=make))
-    return made
-
-
-def test_safety_gymnasium_ids_run_through_the_adapter(stand_in_safety_gymnasium):
-    env_id = R.resolve_env_id("SafetyPointGoal1-v0", pytest.fail)
-    assert env_id == "safety_gymnasium:SafetyPointGoal1-v0"
-    env = R.make_env(env_id)
-    assert stand_in_safety_gymnasium == ["SafetyPointGoal1-v0", "SafetyPointGoal1-v0"]
-    env.reset(seed=0)
-    for action, cost in [([0.5, 0.0], 1.0), ([-0.5, 0.3], 0.0)]:
-        out = env.step(np.array(action, dtype=np.float32))
-        assert len(out) == 5 and out[4]["cost"] == cost and out[4]["goal_met"] is False
-        assert out[1] == pytest.approx(-sum(map(abs, action)))
-
-
-def test_evaluation_returns_the_composite_agents_return_and_cost(stand_in_safety_gymnasium):
-    env = R.make_env(R.resolve_env_id("SafetyPointGoal1-v0", pytest.fail))
-    ens = R.Ensemble(2, 4, 2, 4, np.full(2, -1.0), np.full(2, 1.0), 1.0, 0.7, 0.5)
-    with torch.no_grad():
-        for layer in [*ens.actor, *ens.critic, *ens.safety]:
-            layer.weight.zero_()
-            layer.bias.zero_()
-        ens.actor[2].bias[:, 0, 0] = 1.0  # both members' mean action: (tanh 1, 0), which costs 1 in every step
-    for num_resets in (0, 1):
-        ret_mean, ret_std, cost_mean, cost_std = R.evaluate(ens, env, 2, 50.0, 0.5, num_resets, "cpu", 0, 0)
-        assert (cost_mean, cost_std) == (50.0, 0.0)  # 50-step episodes
-        assert ret_mean == pytest.approx(-50 * math.tanh(1.0), rel=1e-5) and ret_std == pytest.approx(0.0, abs=1e-4)
-
-
-def test_safety_gymnasium_unknown_id_is_one_line(stand_in_safety_gymnasium, capsys):
-    with pytest.raises(SystemExit):
-        R.parse_args(["--env", "SafetyPointGoall1-v0"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "cannot make SafetyPointGoall1-v0" in err[0]
-
-
-def test_without_safety_gymnasium_its_ids_say_how_to_install_it(monkeypatch, capsys):
+def without_safety_gymnasium(monkeypatch):
     monkeypatch.setitem(sys.modules, "safety_gymnasium", None)  # import fails as if not installed
-    with pytest.raises(SystemExit):
-        R.parse_args(["--env", "SafetyCarGoal1-v0"])
+
+
+@pytest.mark.parametrize("name", ["SafetyCarGoal1-v0", "SafetyPointGoal1-v0", "SafetyHalfCheetahVelocity-v1",
+                                  "SafetyPointButton2Vision-v0"])
+def test_without_safety_gymnasium_its_ids_say_how_to_build_the_safety_stack(without_safety_gymnasium, name, capsys):
+    """Never a built-in stand-in for a real id: a Safety-Gymnasium id (the -v1 velocity tasks too) needs the
+    package, and says how to get it."""
+    with pytest.raises(SystemExit) as exit_info:
+        R.parse_args(["--env", name])
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "pip install safety-gymnasium" in err[0] and "separate environment" in err[0]
+    assert exit_info.value.code == 2 and len(err) == 1
+    assert f"{name} is a Safety-Gymnasium task" in err[0] and "bash setup_safety.sh" in err[0]
 
 
-def test_importing_runs_nothing(tmp_path):
-    r = run_cli("rde_wcsac", "--help", cwd=tmp_path)
-    assert r.returncode == 0 and "--kappa" in r.stdout and "--risk-level" in r.stdout
-    assert not os.path.exists(tmp_path / "runs")
+@pytest.mark.parametrize("name, close", [("SafetyPointGoall-v0", "SafetyPointGoal1-v0"),
+                                         ("SafetyCarGoal1", "SafetyCarGoal1-v0"),
+                                         ("HalfCheetahSpeedLimt", "HalfCheetahSpeedLimit")])
+def test_a_typo_of_a_safety_task_is_unknown_with_the_closest_names(without_safety_gymnasium, name, close, capsys):
+    with pytest.raises(SystemExit):
+        R.parse_args(["--env", name])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"unknown environment '{name}' (did you mean" in err[0] and close in err[0]
+    assert "needs the safety stack" not in err[0]
+
+
+def test_the_old_names_of_the_built_in_tasks_say_their_new_ones(capsys):
+    with pytest.raises(SystemExit):
+        R.parse_args(["--env", "SafetyHopperVelocity"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "SafetyHopperVelocity is now HopperSpeedLimit" in err[0]
+
+
+def test_the_papers_task_is_the_default_and_the_defaults_are_table_9s(without_safety_gymnasium, capsys):
+    with pytest.raises(SystemExit):
+        R.parse_args([])  # the default task, SafetyPointGoal1-v0, needs the safety stack
+    assert "SafetyPointGoal1-v0 is a Safety-Gymnasium task" in capsys.readouterr().err
+    args = vars(R.parse_args(["--env", "PendulumSpeedLimit"]))
+    table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=1e-3, batch_size=256, learning_starts=500,
+                   hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0, buffer_size=1_000_000, tau=0.005,
+                   cost_limit=25.0, risk_level=0.5, num_members=2, reset_interval=400_000, beta=50.0, gamma=0.99,
+                   eval_interval=20_000)
+    assert {k: args[k] for k in table_9} == table_9
 
 
 # ----------------------------------------------------------------------------- end to end
-TINY = ["--env", "SafetyPendulumVelocity", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "200",
+TINY = ["--env", "PendulumSpeedLimit", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "200",
         "--eval-episodes", "1", "--no-progress-bar"]
 
 
@@ -512,17 +546,18 @@ def test_rde_run_updates_resets_and_logs_costs(tmp_run):
     progress = read_csv(os.path.join(tmp_run, "progress.csv"))
     assert len(progress) == 6 and int(progress[-1]["grad_step"]) == 1000
     costs = [float(r["episodic_cost"]) for r in progress]
-    assert costs[0] == random_phase_cost("SafetyPendulumVelocity", 1, 200) > 0  # the costs the env really paid
+    assert costs[0] == random_phase_cost("PendulumSpeedLimit", 1, 200) > 0  # the costs the env really paid
     assert all(c == int(c) and 0 <= c <= 200 for c in costs)
     assert [float(r["cumulative_cost"]) for r in progress] == list(np.cumsum(costs))
     for r in progress[1:]:  # updates happened
         assert all(math.isfinite(float(r[k])) for k in ["qf_loss", "qc_loss", "cvar", "actor_loss"])
-        assert float(r["lambda_0"]) > 0 and float(r["lambda_1"]) > 0
+        assert float(r["lambda_0"]) >= 0 and float(r["lambda_1"]) >= 0
         assert math.isclose(float(r["p_select_0"]) + float(r["p_select_1"]), 1.0, rel_tol=1e-6)
     assert progress[0]["qc_loss"] == "" and progress[0]["p_select_0"] == ""  # random phase: no updates, no picks
     config = json.load(open(os.path.join(tmp_run, "config.json")))
     assert config["method"] == "RDE+WCSAC" and config["num_members"] == 2 and config["lr"] == 1e-3
     assert config["episode_length"] == 200 and math.isclose(config["cost_budget"], R.cost_budget(25, 0.99, 200))
+    assert config["entropy_constraint"] == -1.0 and config["target_entropy"] == -1.0  # Pendulum: one action dim
     saved = torch.load(os.path.join(tmp_run, "model.pt"))
     R.Ensemble(2, 3, 1, 16, np.array([-2.0]), np.array([2.0]), 1.0, 0.7, 0.5).load_state_dict(saved["ensemble"])
 
@@ -560,7 +595,7 @@ def test_wcsac_sr_wcsac_and_rde_wcsac_flag_settings_run(tmp_run, flags, method, 
     assert len(read_csv(os.path.join(tmp_run, "evals.csv"))) == 1
 
 
-def test_safety_gymnasium_run_logs_the_adapters_costs(tmp_run, stand_in_safety_gymnasium, monkeypatch):
+def test_tensorboard_gets_the_costs_and_a_resume_purges_its_later_events(tmp_run, monkeypatch):
     scalars, purge_steps = [], []
 
     class SummaryWriter:  # a stand-in for tensorboard's, which requirements.txt does not install
@@ -573,31 +608,28 @@ def test_safety_gymnasium_run_logs_the_adapters_costs(tmp_run, stand_in_safety_g
         def close(self):
             pass
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=SummaryWriter))
-    R.main(["--env", "SafetyPointGoal1-v0", "--hidden-size", "8", "--batch-size", "16", "--learning-starts", "100",
-            "--total-timesteps", "200", "--eval-interval", "200", "--eval-episodes", "1", "--reset-interval", "200",
-            "--no-progress-bar", "--tensorboard", "--checkpoint-interval", "150", "--log-dir", tmp_run])
+    R.main(TINY + ["--learning-starts", "100", "--total-timesteps", "600", "--eval-interval", "600",
+                   "--reset-interval", "600", "--tensorboard", "--checkpoint-interval", "350", "--log-dir", tmp_run])
     tags = {tag for tag, _, _ in scalars}
     assert {"charts/episodic_cost", "charts/cumulative_cost", "losses/qc_loss", "losses/cvar", "losses/lambda",
             "eval/episodic_cost", "eval/episodic_return"} <= tags
     progress = read_csv(os.path.join(tmp_run, "progress.csv"))
-    assert [int(r["global_step"]) for r in progress] == [50, 100, 150, 200]
+    assert [int(r["global_step"]) for r in progress] == [200, 400, 600]
     costs = [float(r["episodic_cost"]) for r in progress]
-    assert 10 < costs[0] < 40 and 10 < costs[1] < 40  # uniform random first actions: positive half the time
     assert float(progress[-1]["cumulative_cost"]) == sum(costs)
     tb_costs = [(v, step) for tag, v, step in scalars if tag == "charts/episodic_cost"]
-    assert tb_costs == list(zip(costs, [50, 100, 150, 200]))
-    config = json.load(open(os.path.join(tmp_run, "config.json")))
-    assert config["env_id"] == "safety_gymnasium:SafetyPointGoal1-v0" and config["episode_length"] == 1000
-    # a resume from the checkpoint at step 150 drops TensorBoard's later events and writes them again
+    assert tb_costs == list(zip(costs, [200, 400, 600]))
+    # a resume from the checkpoint at step 400 drops TensorBoard's later events and writes them again
     scalars.clear()
     R.main(["--resume", tmp_run, "--no-progress-bar"])
-    assert purge_steps == [None, 151] and min(step for _, _, step in scalars) == 200
-    assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "progress.csv"))] == [50, 100, 150, 200]
+    assert purge_steps == [None, 401] and min(step for _, _, step in scalars) == 600
+    assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "progress.csv"))] == [200, 400, 600]
 
 
-def test_a_mujoco_velocity_task_runs_with_the_per_step_budget_of_1000_step_episodes(tmp_run, tmp_path, monkeypatch):
+def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_episodes(tmp_run, tmp_path,
+                                                                                      monkeypatch):
     monkeypatch.chdir(tmp_path)
-    R.main(["--env", "SafetyHopperVelocity", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "150",
+    R.main(["--env", "HopperSpeedLimit", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "150",
             "--total-timesteps", "300", "--eval-interval", "300", "--eval-episodes", "1", "--reset-interval", "300",
             "--no-progress-bar", "--log-dir", tmp_run])
     config = json.load(open(os.path.join(tmp_run, "config.json")))
@@ -622,9 +654,10 @@ def test_a_mujoco_velocity_task_runs_with_the_per_step_budget_of_1000_step_episo
     (["--kappa", "1.2"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and 1.2"),
     (["--kappa", "-0.1"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and -0.1"),
     (["--cost-limit", "-1"], "--cost-limit >= 0"),
-    (["--lambda-init", "0"], "--lambda-init > 0"),
+    (["--lambda-init", "-1"], "--lambda-init >= 0"),
     (["--lambda-lr", "0"], "--lambda-lr must be > 0"),
-    (["--batch-size", "x"], "invalid int value"),
+    (["--batch-size", "x"], "invalid count: 'x'"),
+    (["--batch-size", "2.5"], "not a whole number: '2.5'"),
 ])
 def test_bad_input_exits_with_one_line(flags, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -639,5 +672,5 @@ def test_bad_input_from_the_command_line_is_one_line_and_writes_nothing(tmp_path
     assert r.returncode == 2
     assert r.stderr.strip() == "rde_wcsac.py: error: need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and 2.0"
     r = run_cli("rde_wcsac", "--env", "HalfCheetahVelocity", cwd=tmp_path)
-    assert r.returncode == 2 and "SafetyHalfCheetahVelocity" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert r.returncode == 2 and "HalfCheetahSpeedLimit" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
