@@ -36,12 +36,10 @@ SUITES = {
     "minigrid": {"script": "rde_dqn.py", "base": "DQN", "rrs": [0.5, 1, 2],  # Table 8, Fig. 3c
                  "envs": ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "MiniGrid-SimpleCrossingS9N1-v0",
                           "MiniGrid-FourRooms-v0", "MiniGrid-LavaGapS7-v0"]},
-    # Sec. 5 used Safety Gym's PointGoal, PointButton and CarGoal (--envs SafetyPointGoal1-v0
-    # SafetyPointButton1-v0 SafetyCarGoal1-v0, with safety_gymnasium installed); by default the
-    # velocity-constrained tasks built into rde_wcsac.py. Table 9 gives no replay ratio: 1.
-    "safe": {"script": "rde_wcsac.py", "base": "WCSAC", "rrs": [1],
-             "envs": ["SafetyHalfCheetahVelocity", "SafetyHopperVelocity", "SafetyWalker2dVelocity",
-                      "SafetyAntVelocity"]},
+    # Sec. 5, Fig. 6: Safety Gym's PointGoal, PointButton and CarGoal, on the safety stack (setup_safety.sh:
+    # Python 3.10 with Safety-Gymnasium), whose interpreter the runs use. Table 9 gives no replay ratio: 1.
+    "safe": {"script": "rde_wcsac.py", "base": "WCSAC", "rrs": [1], "python": ".venv-safety/bin/python",
+             "envs": ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]},
 }
 
 
@@ -94,8 +92,8 @@ def parse_args(argv=None):
     p.add_argument("--reset-interval", type=int, default=None,
                    help="T_reset (gradient steps) of SR+X and RDE+X; X never resets (default: the script's, per task)")
     p.add_argument("--root", default="runs", help="folder the run folders go under")
-    p.add_argument("--python", default=None, help="interpreter in the commands (default: python; "
-                                                  "local runs: the one running sweep.py)")
+    p.add_argument("--python", default=None, help="interpreter in the commands (default: the suite's, "
+                   ".venv-safety/bin/python for safe; else python, and for local runs the one running sweep.py)")
     g = p.add_argument_group("what to do (default: print the commands)")
     g.add_argument("--run", action="store_true", help="run the commands here, skipping complete runs")
     g.add_argument("--workers", type=int, default=1, help="runs at a time with --run")
@@ -134,6 +132,9 @@ def parse_args(argv=None):
             p.error(f"{flag} after '--' would change the methods themselves; use sweep.py's {ours}")
     if args.run and args.slurm:
         p.error("choose one of --run and --slurm")
+    if args.run and not args.python and "python" in suite and not os.path.exists(interpreter(args, None)):
+        p.error(f"the {args.suite} suite runs on the safety stack, {interpreter(args, None)}, which is not there: "
+                f"bash setup_safety.sh first (or --python PATH)")
     return args
 
 
@@ -148,10 +149,20 @@ def run_dir(root, suite, env, method, rr, seed):
     return os.path.join(root, suite, env.replace("/", "_"), f"{method}_rr{rr_text(rr)}", f"seed{seed}")
 
 
+def interpreter(args, default):
+    """--python, else the suite's own (safe: the safety stack's, in the repository), else `default`."""
+    if args.python:
+        return args.python
+    own = SUITES[args.suite].get("python")
+    return os.path.relpath(os.path.join(HERE, own)) if own else default
+
+
 def matrix(args, python="python"):
-    """[(run folder, argv)] in the order task, replay ratio, method, seed (the Slurm array's order)."""
+    """[(run folder, argv)] in the order task, replay ratio, method, seed (the Slurm array's order); `python` is
+    the interpreter where neither --python nor the suite names one."""
     suite = SUITES[args.suite]
     script = os.path.relpath(os.path.join(HERE, suite["script"]))
+    python = interpreter(args, python)
     runs = []
     for env in args.envs:
         for rr in args.replay_ratios:
@@ -306,15 +317,15 @@ def main(argv=None):
     if args.move_aside:
         print(move_aside(args.move_aside))
         return 0
-    runs = matrix(args, python=args.python or "python")
+    runs = matrix(args, python="python")
     if args.run:
-        runs = matrix(args, python=args.python or sys.executable)
+        runs = matrix(args, python=sys.executable)
         if run_local(runs, args.workers):
             sys.exit(1)
         return 0
     if args.slurm:
         with open(args.slurm, "w") as f:
-            f.write(slurm_script(args, runs, args.python or "python"))
+            f.write(slurm_script(args, runs, args.python or "python"))  # sweep.py's --state: any python
         print(f"wrote {args.slurm}: {len(runs)} array tasks; submit with: sbatch {args.slurm}", file=sys.stderr)
         return 0
     states = [run_state(folder) for folder, _ in runs]

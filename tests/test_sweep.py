@@ -36,7 +36,7 @@ def write_run(folder, total, eval_steps):
     ("dmc", "rde_sac.py", 9, ["1", "2", "4"]),
     ("atari", "rde_dqn.py", 26, ["1", "2", "4"]),
     ("minigrid", "rde_dqn.py", 5, ["0.5", "1", "2"]),
-    ("safe", "rde_wcsac.py", 4, ["1"]),
+    ("safe", "rde_wcsac.py", 3, ["1"]),
 ])
 def test_each_suite_has_tasks_x_replay_ratios_x_three_methods_x_five_seeds(suite, script, tasks, rrs):
     runs = commands("--suite", suite)
@@ -67,10 +67,14 @@ def test_exact_commands_and_folders():
     assert [folder for folder, _ in atari] == ["runs/atari/Pong/DQN_rr4/seed1", "runs/atari/Pong/SR+DQN_rr4/seed1",
                                                "runs/atari/Pong/RDE+DQN_rr4/seed1"]
     safe = commands("--suite", "safe", "--seeds", "1", "--methods", "SR+WCSAC")
-    assert shlex.join(safe[0][1]) == ("python rde_wcsac.py --env SafetyHalfCheetahVelocity --seed 1 "
+    # Fig. 6's three Safety Gym tasks, run by the safety stack's interpreter (setup_safety.sh)
+    assert [argv[argv.index("--env") + 1] for _, argv in safe] == ["SafetyPointGoal1-v0", "SafetyPointButton1-v0",
+                                                                    "SafetyCarGoal1-v0"]
+    assert shlex.join(safe[0][1]) == (".venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --seed 1 "
                                       "--replay-ratio 1 --num-members 1 "
-                                      "--log-dir runs/safe/SafetyHalfCheetahVelocity/SR+WCSAC_rr1/seed1 "
+                                      "--log-dir runs/safe/SafetyPointGoal1-v0/SR+WCSAC_rr1/seed1 "
                                       "--no-progress-bar")
+    assert commands("--suite", "safe", "--python", "py310")[0][1][0] == "py310"
 
 
 def test_reset_interval_goes_to_sr_and_rde_only_and_cannot_be_passed_through():
@@ -102,6 +106,14 @@ def test_methods_by_any_name_and_rde_members():
 def test_bad_input_exits_with_one_line(argv, message):
     r = subprocess.run([sys.executable, "sweep.py", *argv], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+
+
+def test_the_safe_suite_without_the_safety_stack_is_refused_with_one_line(monkeypatch, capsys):
+    monkeypatch.setitem(SW.SUITES, "safe", {**SW.SUITES["safe"], "python": ".venv-nowhere/bin/python"})
+    with pytest.raises(SystemExit) as exit_info:
+        SW.parse_args(["--suite", "safe", "--run"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and "bash setup_safety.sh" in err[0]
 
 
 # ----------------------------------------------------------------------------- run state and resume
