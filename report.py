@@ -59,7 +59,7 @@ def parse_args(argv=None):
                    help="also use runs that have no evaluation at total_timesteps (interrupted or running)")
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
                    help="write PNG figures (needs matplotlib: pip install -r requirements-report.txt)")
-    p.add_argument("--dpi", type=int, default=90, help="resolution of the PNG figures")
+    p.add_argument("--dpi", type=int, default=150, help="resolution of the PNG figures")
     args = p.parse_args(argv)
     for name in ["last_evals", "reps", "bins", "dpi"]:
         if getattr(args, name) < 1:
@@ -441,13 +441,13 @@ def progress_matrix(runs, column, points=200):
 
 
 def plot_curves(plt, path, task, rr, by_method, args):
-    """Fig. 4 (and Fig. 7 for safe runs): mean over seeds, 95% bootstrap band, dotted lines at resets."""
+    """Fig. 4 (and Fig. 7 for safe runs): mean over seeds, 95% bootstrap band, dashed lines at resets."""
     safe = any(r["safe"] for runs in by_method.values() for r in runs)
     panels = [("evals", "return_mean", "evaluation return")]
     if safe:
         panels += [("evals", "cost_mean", "evaluation cost"),
                    ("progress", "cumulative_cost", "cumulative training cost")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.2), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
     labels = list(by_method)
     for ax, (source, column, title) in zip(axes[0], panels):
         for label, runs in by_method.items():
@@ -461,8 +461,22 @@ def plot_curves(plt, path, task, rr, by_method, args):
             if len(runs) > 1:
                 ax.fill_between(steps, lo, hi, color=c, alpha=0.2, lw=0)
             for s in np.unique(np.concatenate([r["resets"] for r in runs])):
-                ax.axvline(s, color=c, ls=":", lw=0.7, alpha=0.6)
+                ax.axvline(s, color=c, ls=(0, (3, 2)), lw=1.0, alpha=0.75)
+        if column == "cost_mean":  # the constraint: the cost limit of one episode
+            limits = sorted({float(r["config"]["cost_limit"]) for runs in by_method.values() for r in runs})
+            for limit in limits:
+                ax.axhline(limit, color="black", lw=1.0, ls="--", label=f"cost limit {limit:g} per episode")
+        if column == "cumulative_cost":  # what the limit allows: cost_limit per episode of episode_length steps
+            xmax = max(r["total"] for runs in by_method.values() for r in runs)
+            pairs = {(float(r["config"]["cost_limit"]), int(r["config"].get("episode_length") or 1000))
+                     for runs in by_method.values() for r in runs}
+            for limit, length in sorted(pairs):
+                ax.plot([0, xmax], [0, limit * xmax / length], color="black", lw=1.0, ls="--",
+                        label=f"limit {limit:g} per {length}-step episode")
+        if column in ("cost_mean", "cumulative_cost"):
+            ax.legend(fontsize=7, loc="upper left")
         ax.set_xlabel("environment steps")
+        ax.set_ylabel(title)
         ax.set_title(f"{task} (RR {rr_text(rr)}): {title}", fontsize=9)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
@@ -505,7 +519,7 @@ def plot_p_select(plt, path, task, rr, label, runs, args):
         line, = ax.plot(centres, mean[:, k], lw=1.3, marker="." if bins < 40 else None,
                         label=f"member {k} (theta_{k + 1})")
         for s in np.unique(np.concatenate([r["resets"][r["reset_members"] == k] for r in runs])):
-            ax.axvline(s, color=line.get_color(), ls=":", lw=0.8, alpha=0.7)
+            ax.axvline(s, color=line.get_color(), ls=(0, (3, 2)), lw=1.0, alpha=0.75)
     ax.axhline(1 / n, color="gray", lw=0.6, ls="--")
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("environment steps")
@@ -544,14 +558,18 @@ def plot_iqm(plt, path, algo, rows, ylabel, args):
 # The report
 # ---------------------------------------------------------------------------------------------
 def load_runs(args):
-    runs = [load_run(d, args.label_by) for d in find_run_dirs(args.paths)]
-    incomplete = [r for r in runs if not r["complete"]]
-    if incomplete and not args.include_incomplete:
-        print(f"report.py: left out {len(incomplete)} incomplete run(s) (no evaluation at total_timesteps; "
-              f"--include-incomplete uses them): {', '.join(r['dir'] for r in incomplete[:5])}"
-              f"{' ...' if len(incomplete) > 5 else ''}", file=sys.stderr)
-        runs = [r for r in runs if r["complete"]]
-    runs = [r for r in runs if len(r["evals"]["global_step"])]
+    """The runs to report; every run folder left out is named on stderr with the reason, one line each."""
+    runs, kept = [load_run(d, args.label_by) for d in find_run_dirs(args.paths)], []
+    for r in runs:
+        if not len(r["evals"]["global_step"]):
+            why = "no evaluation yet (evals.csv has no rows)"
+        elif not r["complete"] and not args.include_incomplete:
+            why = "incomplete, no evaluation at total_timesteps (--include-incomplete uses it)"
+        else:
+            kept.append(r)
+            continue
+        print(f"report.py: left out {r['dir']}: {why}", file=sys.stderr)
+    runs = kept
     if not runs:
         raise ReportError("no run with evaluations to report (all runs incomplete or without evals.csv rows)")
     return runs
@@ -719,7 +737,7 @@ def report(args):
 
     # --- learning curves (Fig. 4) and selection probabilities (Fig. 5b)
     if plt:
-        page.append("## Learning curves\n\nMean over seeds, 95% bootstrap band over seeds, dotted lines at the "
+        page.append("## Learning curves\n\nMean over seeds, 95% bootstrap band over seeds, dashed lines at the "
                     "resets (in the colour of the method).\n")
         for (task, rr), rs in sorted(group(runs, "task", "rr").items()):
             by_method = {m: g for (m,), g in sorted(group(rs, "method").items(), key=lambda kv: method_order(kv[0][0]))}
@@ -730,7 +748,7 @@ def report(args):
                      if int(g[0]["config"]["num_members"]) > 1 and any("p_select_0" in r["progress"] for r in g)]
         if ensembles:
             page.append("## Empirical selection probability (Fig. 5b)\n\nFraction of the policy's steps in which each "
-                        f"member's proposal was taken, in {args.bins} time bins, mean over seeds; dotted lines at that "
+                        f"member's proposal was taken, in {args.bins} time bins, mean over seeds; dashed lines at that "
                         "member's resets.\n")
         for (task, rr, method), rs in ensembles:
             name = f"p_select_{slug(task)}_rr{rr_text(rr)}_{slug(method)}.png"

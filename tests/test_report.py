@@ -79,6 +79,14 @@ def test_recognition_ignores_folder_names_and_the_method_key(tmp_path):
     assert REP.load_run(str(d))["method"] == "SR+DQN"
 
 
+@pytest.mark.parametrize("script, base", [("rde_sac", "SAC"), ("rde_dqn", "DQN"), ("rde_wcsac", "WCSAC")])
+@pytest.mark.parametrize("members, interval", [(1, 0), (1, 100), (2, 100), (2, 0)])
+def test_the_report_labels_a_run_as_its_script_names_it_in_config_json(script, base, members, interval):
+    keys = {"rde_sac": {}, "rde_dqn": DQN_KEYS, "rde_wcsac": WCSAC_KEYS}[script]
+    config = {**keys, "num_members": members, "reset_interval": interval}
+    assert REP.method_label(config) == load(script).method_name(base, members, interval)
+
+
 def test_label_by_splits_methods_by_a_config_key():
     assert REP.method_label({**SR, "reset_interval": 200_000}, ["reset_interval"]) == "SR+SAC (reset_interval=200000)"
 
@@ -314,6 +322,30 @@ def test_figures_are_written_for_every_task_and_ensemble(hand_made, tmp_path):
     assert all(f"]({name})" in page for name in names)
 
 
+def test_figures_label_every_axis_mark_the_resets_and_draw_the_cost_limit(hand_made, tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+    saved, savefig = {}, matplotlib.figure.Figure.savefig
+
+    def capture(fig, path, *args, **kwargs):
+        saved[os.path.basename(path)] = [
+            {"ylabel": ax.get_ylabel(), "xlabel": ax.get_xlabel(),
+             "vertical": [line.get_xdata()[0] for line in ax.lines if len(set(line.get_xdata())) == 1
+                          and line.get_linewidth() >= 1.0],
+             "lines": [(list(line.get_xdata()), list(line.get_ydata()), line.get_label()) for line in ax.lines]}
+            for ax in fig.axes]
+        return savefig(fig, path, *args, **kwargs)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", capture)
+    REP.main([str(hand_made), "--out", str(tmp_path / "out"), "--reps", "100"])
+    assert all(ax["ylabel"] and ax["xlabel"] for axes in saved.values() for ax in axes)
+    assert {500, 600, 900} <= set(saved["curves_task-a_rr1.png"][0]["vertical"])  # every reset, visibly drawn
+    evaluation_cost, cumulative = saved["curves_SafetyHopperVelocity_rr1.png"][1:]
+    limit = [line for line in evaluation_cost["lines"] if line[2].startswith("cost limit")]
+    assert limit and set(limit[0][1]) == {25.0}  # a horizontal line at the limit per episode
+    allowed = [line for line in cumulative["lines"] if line[2].startswith("limit")]
+    assert allowed and allowed[0][1] == [0.0, 25.0 * 1000 / 1000]  # 25 per 1000-step episode over 1000 steps
+
+
 def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
     with pytest.raises(SystemExit) as e:
@@ -322,11 +354,15 @@ def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, mon
                             "(or --no-figures for the tables alone)")
 
 
-def test_incomplete_runs_are_left_out_unless_asked(hand_made, tmp_path, capsys):
-    write_run(hand_made / "task-a" / "cut" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000}, [(500, 1.0)])
+def test_every_run_left_out_is_named_with_why(hand_made, tmp_path, capsys):
+    cut = write_run(hand_made / "task-a" / "cut" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000}, [(500, 1.0)])
+    fresh = write_run(hand_made / "task-a" / "fresh" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000}, [])
     out = str(tmp_path / "out")
     REP.main([str(hand_made), "--out", out, "--no-figures", "--reps", "50"])
-    assert "left out 1 incomplete run" in capsys.readouterr().err
+    err = capsys.readouterr().err.splitlines()
+    assert f"report.py: left out {os.path.normpath(cut)}: incomplete, no evaluation at total_timesteps " \
+           "(--include-incomplete uses it)" in err
+    assert f"report.py: left out {os.path.normpath(fresh)}: no evaluation yet (evals.csv has no rows)" in err
     assert not any("cut" in r["dir"] for r in read_csv(os.path.join(out, "runs.csv")))
     REP.main([str(hand_made), "--out", out, "--no-figures", "--reps", "50", "--include-incomplete"])
     assert any("cut" in r["dir"] for r in read_csv(os.path.join(out, "runs.csv")))
