@@ -235,9 +235,15 @@ def resolve_env(name, error):
         return f"ALE/{games[key]}-v5", "atari"
     if key in tasks:
         return tasks[key], "minigrid"
-    import ale_py
-    import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
-    gym.register_envs(ale_py)
+    try:
+        import ale_py
+        gym.register_envs(ale_py)
+    except ImportError:  # without ale-py no ALE id is registered
+        pass
+    try:
+        import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
+    except ImportError:
+        pass
     spec = gym.registry.get(name)
     if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
         v5 = {gym.registry[i].kwargs["game"]: i for i in gym.registry
