@@ -344,7 +344,9 @@ class EnsembleLinear(nn.Module):
         self.bias[k].uniform_(-bound, bound)
 
     def forward(self, x):
-        return x @ self.weight + self.bias
+        if x.dim() == 2:  # an input shared by all members: [B, in] seen as [N, B, in], without a copy
+            x = x.expand(self.weight.shape[0], *x.shape)
+        return torch.baddbmm(self.bias, x, self.weight)  # one fused batched matmul for all members
 
 
 class EnsembleConv2d(nn.Module):
@@ -386,15 +388,16 @@ class QNetwork(nn.Module):
             self.layers = nn.ModuleList(EnsembleLinear((num_members,), i, o) for i, o in zip(sizes[:-1], sizes[1:]))
 
     def forward(self, obs):
-        x, layers = obs, self.layers
+        *hidden, output = self.layers  # a list (slicing a ModuleList builds a new one, each call)
+        x = obs
         if self.cnn:
             x = obs.float() / 255.0
-            for conv in layers[:3]:
+            for conv in hidden[:3]:
                 x = F.relu(conv(x))  # [B, N * channels, H, W]
-            x, layers = x.view(x.shape[0], layers[0].weight.shape[0], -1).transpose(0, 1), layers[3:]  # [N, B, 3136]
-        for layer in layers[:-1]:
+            x, hidden = x.view(x.shape[0], hidden[0].weight.shape[0], -1).transpose(0, 1), hidden[3:]  # [N, B, 3136]
+        for layer in hidden:
             x = F.relu(layer(x))
-        return layers[-1](x)
+        return output(x)
 
 
 class Ensemble(nn.Module):
@@ -461,6 +464,10 @@ class EnsembleAdam(torch.optim.Optimizer):
             torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
             torch._foreach_addcdiv_(params, exp_avg, denom)
 
+    # torch wraps an optimizer's step() for its profiler and step hooks, which cost about 0.1 ms a call on a CPU (a
+    # third of a small network's whole step); we use neither, and mark the step as wrapped so that it stays bare.
+    step.hooked = True
+
     @torch.no_grad()
     def reset_member(self, k, params=None):
         """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
@@ -503,12 +510,13 @@ class EnsembleRMSprop(EnsembleAdam):
             torch._foreach_add_(denom, eps)
             torch._foreach_addcdiv_(params, grads, denom, value=-lr)
 
+    step.hooked = True  # bare, as EnsembleAdam's
+
 
 def make_optimizer(ens, name, lr):
-    """One optimizer over the Q-network, a parameter group per layer (output layer last), so that a reset of
-    depth d can clear exactly the last d layers' state of one member (reset_member)."""
-    cls = {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name]
-    return cls([{"params": list(layer.parameters())} for layer in ens.q.layers], lr)
+    """One optimizer over the whole Q-network, one foreach pass per step; its state is per parameter and member,
+    so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
+    return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -532,7 +540,8 @@ class ReplayBuffer:
         self.frames[j] = torch.as_tensor(obs[-1] if self.stack > 1 else obs)
         self.first[j] = first
         self.valid[j:j + self.stack] = False  # slot j and the slots whose stacks needed its old frame
-        self.valid[:max(0, j + self.stack - self.capacity)] = False  # (the same, past the end of the ring)
+        if j + self.stack > self.capacity:
+            self.valid[:j + self.stack - self.capacity] = False  # (the same, past the end of the ring)
         self.pos, self.size = (j + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def add(self, obs, action, reward, terminal, next_obs, episode_end):
@@ -544,7 +553,9 @@ class ReplayBuffer:
         self.valid[i], self.newest, self.new_episode = True, i, episode_end
 
     def _stack(self, idx):
-        """Frame indices [B, stack] (oldest first) of the observations at slots idx."""
+        """Frame indices [B, stack] (oldest first) of the observations at slots idx; [B] for vectors (stack 1)."""
+        if self.stack == 1:
+            return idx
         cols, same_episode = [idx], torch.ones_like(idx, dtype=torch.bool)
         for d in range(1, self.stack):
             same_episode = same_episode & ~self.first[(idx - d + 1) % self.capacity]
@@ -559,8 +570,8 @@ class ReplayBuffer:
         ok = self.valid[cand]
         idx = cand.gather(0, ok.byte().argmax(dim=0, keepdim=True)).squeeze(0)
         idx = torch.where(ok.any(dim=0), idx, self.newest)
-        obs, next_obs = (self.frames[self._stack(i)].squeeze(1) for i in (idx, (idx + 1) % self.capacity))
-        return obs, self.action[idx], self.reward[idx], next_obs, self.terminal[idx]  # squeeze: MLP inputs
+        obs, next_obs = (self.frames[self._stack(i)] for i in (idx, (idx + 1) % self.capacity))
+        return obs, self.action[idx], self.reward[idx], next_obs, self.terminal[idx]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -589,8 +600,10 @@ def exact_ratio(replay_ratio):
 
 
 def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1)."""
-    return max(0, math.floor((global_step - learning_starts) * exact_ratio(replay_ratio)))
+    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1).
+    In integers (floor division), which a loop asking at every step can afford; Fraction arithmetic it cannot."""
+    rr = exact_ratio(replay_ratio)
+    return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
 
 
 def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
@@ -598,7 +611,8 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
     (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
     if reset_interval == 0:
         return 0
-    return math.floor(global_step * num_members * exact_ratio(replay_ratio) / reset_interval)
+    rr = exact_ratio(replay_ratio)
+    return global_step * num_members * rr.numerator // (rr.denominator * reset_interval)
 
 
 def oldest_member(num_resets, num_members):
@@ -676,7 +690,7 @@ def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
     loss, q = dqn_loss(ens, batch, gamma)
     optimizer.zero_grad(set_to_none=True)
     loss.sum().backward()
-    clip_grad_norm_per_member(ens.q.parameters(), max_grad_norm)
+    clip_grad_norm_per_member(optimizer.param_groups[0]["params"], max_grad_norm)  # the Q-network's, as a list
     optimizer.step()
     return torch.stack([loss.detach(), q])
 

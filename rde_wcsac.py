@@ -337,9 +337,10 @@ def mlp(ens_shape, sizes):
 
 
 def forward_mlp(layers, x, member=None):
-    for layer in layers[:-1]:
+    *hidden, output = layers  # a list (slicing a ModuleList builds a new one, each call)
+    for layer in hidden:
         x = F.relu(layer(x, member))
-    return layers[-1](x, member)
+    return output(x, member)
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5, 2
@@ -468,6 +469,10 @@ class EnsembleAdam(torch.optim.Optimizer):
             torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
             torch._foreach_addcdiv_(params, exp_avg, denom)
 
+    # torch wraps an optimizer's step() for its profiler and step hooks, which cost about 0.1 ms a call on a CPU (a
+    # third of a small network's whole step); we use neither, and mark the step as wrapped so that it stays bare.
+    step.hooked = True
+
     @torch.no_grad()
     def reset_member(self, k, params=None):
         """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
@@ -547,8 +552,10 @@ def exact_ratio(replay_ratio):
 
 
 def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1)."""
-    return max(0, math.floor((global_step - learning_starts) * exact_ratio(replay_ratio)))
+    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1).
+    In integers (floor division), which a loop asking at every step can afford; Fraction arithmetic it cannot."""
+    rr = exact_ratio(replay_ratio)
+    return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
 
 
 def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
@@ -556,7 +563,8 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
     (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
     if reset_interval == 0:
         return 0
-    return math.floor(global_step * num_members * exact_ratio(replay_ratio) / reset_interval)
+    rr = exact_ratio(replay_ratio)
+    return global_step * num_members * rr.numerator // (rr.denominator * reset_interval)
 
 
 def oldest_member(num_resets, num_members):

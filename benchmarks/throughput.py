@@ -1,85 +1,66 @@
-"""Environment steps per second of rde_sac.py's training loop after learning starts.
+"""rde_sac.py's and rde_wcsac.py's speed, measured side by side in one run: rde_sac.py at N = 1 against a
+plain-torch SAC loop of the same networks, batch and schedule (benchmarks/plain_loops.py), and the cost of
+N = 2 over N = 1 at 256 units for both scripts. Steps per second are the script's own (its progress.csv,
+evaluation left out), after learning starts; settings alternate round by round.
 
-Measures N=1 and N=2 at replay ratios 1 and 4 with the batched ensemble, and the same N=2 run with
-the members kept as separate one-member ensembles updated in a Python loop, so that the gain of
-batching is measured, not assumed. Defaults: 256-unit networks, batch 256, DMC cheetah-run.
-
-    python benchmarks/throughput.py                    # full table (a few minutes on 2 CPU cores)
-    python benchmarks/throughput.py --steps 100        # quicker, noisier
+    python benchmarks/throughput.py                  # about 8 minutes on 2 CPU cores
+    python benchmarks/throughput.py --rounds 1
 """
 import argparse
 import os
+import statistics
 import sys
-import time
 
-import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import rde_sac as R  # noqa: E402
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.dirname(HERE), HERE]
+import rde_sac  # noqa: E402
+import rde_wcsac  # noqa: E402
+from common import machine_line, rounds_table, script_sps  # noqa: E402
+from plain_loops import plain_sac  # noqa: E402
 
-
-def measure(env_id, layout, N, rr, steps, warmup, hidden, batch_size, device):
-    torch.manual_seed(0)
-    env = R.make_env(env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    build = lambda n: R.Ensemble(n, obs_dim, act_dim, hidden, env.action_space.low, env.action_space.high, 1.0).to(device)
-    members = [build(N)] if layout == "batched" else [build(1) for _ in range(N)]
-    optimizers = [R.make_optimizers(m, 3e-4) for m in members]
-    rb = R.ReplayBuffer(warmup + steps, obs_dim, act_dim, device)
-    obs, _ = env.reset(seed=0)
-    for _ in range(warmup):  # learning has not started yet: random actions, no updates
-        action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        rb.add(obs, action, reward, next_obs, terminated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-    grad_step, start = 0, time.perf_counter()
-    for t in range(1, steps + 1):
-        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
-        if layout == "batched":
-            action, _ = R.composite_action(members[0], obs_t, 50.0, num_resets=1)
-        else:  # each member proposes in turn; the oldest (member 1 after one reset) scores them
-            with torch.no_grad():
-                proposals = torch.cat([m.act(obs_t.unsqueeze(0))[0].squeeze(1) for m in members])
-                q = members[1 % N].q(obs_t, proposals, member=0).min(dim=0).values
-                action = proposals[torch.multinomial(R.selection_probs(q, 50.0), 1)].squeeze(0)
-        action = action.cpu().numpy()
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        rb.add(obs, action, reward, next_obs, terminated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-        while grad_step < R.num_updates_due(t, 0, rr):
-            batch = rb.sample(batch_size)
-            for m, opt in zip(members, optimizers):
-                R.sac_update(m, opt, batch, 0.99, 0.005, -float(act_dim))
-            grad_step += 1
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return steps / (time.perf_counter() - start)
+# Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
+PENDULUM = ["--env", "Pendulum-v1", "--num-members", "1", "--reset-interval", "0", "--learning-starts", "1000",
+            "--hidden-size", "256", "--batch-size", "256", "--eval-interval", "10000000"]
+# N = 2 against N = 1 at 256 units and batch 256 on 1000-step MuJoCo tasks.
+COST = {"rde_sac cheetah-run": (rde_sac, ["--env", "cheetah-run", "--hidden-size", "256", "--batch-size", "256"]),
+        "rde_wcsac HalfCheetahSpeedLimit": (rde_wcsac, ["--env", "HalfCheetahSpeedLimit"])}  # Table 9: 256, 256
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", default="cheetah-run")
-    p.add_argument("--steps", type=int, default=300, help="measured environment steps per setting")
-    p.add_argument("--warmup", type=int, default=1000, help="random steps before learning starts")
-    p.add_argument("--hidden-size", type=int, default=256)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--cuda", action="store_true")
+    p.add_argument("--steps", type=int, default=1000, help="steps after learning starts, per measurement")
+    p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
     args = p.parse_args(argv)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    env_id = R.resolve_env_id(args.env, p.error)
-    print(f"# rde_sac.py throughput on {args.env}, hidden {args.hidden_size}, batch {args.batch_size}, "
-          f"{args.steps} steps after {args.warmup} random steps, device {device}, torch threads "
-          f"{torch.get_num_threads()}, {os.cpu_count()} CPUs")
-    print(f"{'RR':>4} {'N=1 batched':>12} {'N=2 batched':>12} {'N=2 looped':>12} {'cost N2/N1':>11} {'loop/batched':>13}")
-    for rr in (1.0, 4.0):
-        steps = max(args.steps // int(rr), 20)
-        sps = {(layout, N): measure(env_id, layout, N, rr, steps, args.warmup, args.hidden_size, args.batch_size,
-                                    device) for layout, N in [("batched", 1), ("batched", 2), ("looped", 2)]}
-        one, two, loop = sps["batched", 1], sps["batched", 2], sps["looped", 2]
-        print(f"{rr:>4g} {one:>12.1f} {two:>12.1f} {loop:>12.1f} {one / two:>11.2f} {two / loop:>13.2f}", flush=True)
-    print("# cost N2/N1: time per env step of N=2 relative to N=1 (target <= 1.8); "
-          "loop/batched: speed-up of batching over the Python loop of members")
+    device = torch.device("cpu")
+    print(f"# rde_sac.py / rde_wcsac.py throughput: {machine_line(device)}", flush=True)
+
+    def pendulum(name):
+        if name == "plain":
+            return plain_sac(steps=args.steps)
+        return script_sps(rde_sac, PENDULUM + ["--total-timesteps", str(1000 + args.steps)], 1000)
+    sps = rounds_table(pendulum, ["plain", "rde_sac"], args.rounds)
+    print(f"\n## N = 1 against a plain-torch SAC loop: Pendulum-v1, 2 x 256, batch 256, RR 1, {args.steps} steps")
+    print(f"{'round':>5} {'plain SPS':>10} {'rde_sac SPS':>12} {'rde_sac/plain':>14}")
+    for i, (a, b) in enumerate(zip(sps["plain"], sps["rde_sac"]), start=1):
+        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
+    ratios = [b / a for a, b in zip(sps["plain"], sps["rde_sac"])]
+    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps['rde_sac']):>12.1f} "
+          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+    print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
+    print(f"{'script and task':<34} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
+    for name, (module, flags) in COST.items():
+        def run(n, module=module, flags=flags):
+            return script_sps(module, flags + ["--num-members", str(n), "--reset-interval", "0", "--learning-starts",
+                                               "1000", "--total-timesteps", str(1000 + args.steps),
+                                               "--eval-interval", "10000000"], 1000)
+        sps = rounds_table(run, [1, 2], args.rounds)
+        for i, (a, b) in enumerate(zip(sps[1], sps[2]), start=1):
+            print(f"{name:<34} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f}", flush=True)
+        print(f"{name:<34} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
+              f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f}", flush=True)
+    print("# N2/N1: time per env step of N = 2 over N = 1")
 
 
 if __name__ == "__main__":

@@ -1,25 +1,35 @@
-"""Environment steps per second of rde_dqn.py's training loop after learning starts, and the replay
-buffer's resident memory for 1e5 Atari transitions.
+"""rde_dqn.py's speed, measured side by side in one run: N = 1 against a plain-torch DQN loop of the same network,
+batch and schedule (benchmarks/plain_loops.py), and the cost of N = 2 over N = 1 on MiniGrid's 256-unit MLP and
+Atari's Nature CNN; then the replay buffer's resident memory for 1e5 Atari transitions. Steps per second are the
+script's own (its progress.csv, evaluation left out), after learning starts; settings alternate round by round.
 
-Measures N=1 and N=2 at replay ratio 1 on a MiniGrid task (5-layer MLP, Table 8's batch 256 and
-RMSprop) and on an Atari game (Nature CNN, Table 7's batch 32 and Adam): each step acts with the
-composite agent (epsilon 0, so every step runs the ensemble), steps the environment, stores the
-transition, takes one gradient step of all members and updates the targets, as `main` does. The
-memory figure is the growth of this process's resident set while a buffer of 1e5 slots is filled.
-
-    python benchmarks/throughput_dqn.py                        # a few minutes on 2 CPU cores
-    python benchmarks/throughput_dqn.py --steps 50 --no-memory  # quicker, noisier
+    python benchmarks/throughput_dqn.py              # about 8 minutes on 2 CPU cores
+    python benchmarks/throughput_dqn.py --rounds 1 --no-memory
 """
 import argparse
 import os
+import statistics
 import sys
 import time
 
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
+from common import machine_line, rounds_table, script_sps  # noqa: E402
+from plain_loops import plain_dqn  # noqa: E402
+
+# CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
+# every 500 steps, one gradient step per environment step (RR 1), 1000 random steps first.
+CARTPOLE = ["--env", "CartPole-v1", "--num-members", "1", "--reset-interval", "0", "--learning-starts", "1000",
+            "--batch-size", "128", "--eval-interval", "10000000"]
+# N = 2 against N = 1: Table 8's MiniGrid MLP (256 units, batch 256, RMSprop) and Table 7's Atari CNN (batch 32).
+COST = {"MiniGrid-FourRooms-v0 (MLP 256, batch 256)": ["--env", "MiniGrid-FourRooms-v0", "--learning-starts", "1000",
+                                                       "--reset-interval", "0", "--eval-interval", "10000000"],
+        "ALE/Breakout-v5 (Nature CNN, batch 32)": ["--env", "Breakout", "--learning-starts", "500",
+                                                   "--reset-interval", "0", "--eval-interval", "10000000"]}
 
 
 def rss_mib():
@@ -27,42 +37,11 @@ def rss_mib():
         return next(int(line.split()[1]) for line in f if line.startswith("VmRSS")) / 1024
 
 
-def measure(env_id, family, N, steps, warmup, device):
-    args = R.parse_args(["--env", env_id, "--num-members", str(N)])  # the per-task defaults of Tables 7-8
-    torch.manual_seed(0)
-    np.random.seed(0)
-    atari = family == "atari"
-    env = R.make_env(env_id, family)
-    shape, A = env.observation_space.shape, int(env.action_space.n)
-    ens = R.Ensemble(N, shape, A, args.hidden_size, cnn=atari).to(device)
-    opts = R.make_optimizers(ens, args.optimizer, args.lr)
-    rb = R.ReplayBuffer(warmup + steps + 1, shape[1:] if atari else shape, torch.uint8 if atari else torch.float32,
-                        shape[0] if atari else 1, device)
-    obs, _ = env.reset(seed=0)
-    for t in range(warmup + steps):
-        if t == warmup:
-            start = time.perf_counter()
-        if t < warmup:  # before learning starts: random actions, no updates
-            action = int(np.random.randint(A))
-        else:
-            action, _ = R.select_action(ens, obs, 0.0, args.beta, 1, A, device)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        rb.add(obs, action, float(np.clip(reward, -1, 1)), terminated, next_obs, terminated or truncated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-        if t >= warmup:
-            R.dqn_update(ens, opts, rb.sample(args.batch_size), args.gamma, args.max_grad_norm)  # RR = 1
-            if t % args.target_update_interval == 0:
-                ens.update_targets(args.tau)
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return steps / (time.perf_counter() - start), args
-
-
 def buffer_memory(n, device):
     before = rss_mib()
     rb = R.ReplayBuffer(n, (84, 84), torch.uint8, 4, device)
     frames = np.random.default_rng(0).integers(0, 256, (64, 4, 84, 84), dtype=np.uint8)
-    start, episode_end = time.perf_counter(), False
+    start = time.perf_counter()
     for t in range(n):
         episode_end = t % 2000 == 1999  # whole games of 2000 steps: one extra slot each
         rb.add(frames[t % 64], t % 6, 1.0, episode_end, frames[(t + 1) % 64], episode_end)
@@ -75,29 +54,42 @@ def buffer_memory(n, device):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--minigrid", default="MiniGrid-FourRooms-v0")
-    p.add_argument("--atari", default="Pong")
-    p.add_argument("--steps", type=int, default=200, help="measured environment steps per setting")
-    p.add_argument("--warmup", type=int, default=1000, help="random steps before learning starts")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--steps", type=int, default=3000, help="CartPole steps after learning starts, per measurement")
+    p.add_argument("--cost-steps", type=int, default=1200, help="MiniGrid steps after learning starts (Atari: half)")
+    p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
     p.add_argument("--memory", action=argparse.BooleanOptionalAction, default=True,
                    help="also fill a 1e5-transition Atari buffer and report its resident memory")
-    p.add_argument("--cuda", action="store_true")
     args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    print(f"# rde_dqn.py throughput at replay ratio 1, {args.steps} steps after {args.warmup} random steps, "
-          f"device {device}, torch threads {torch.get_num_threads()}, {os.cpu_count()} CPUs")
-    print(f"{'task':<24} {'net':>10} {'batch':>5} {'N=1 SPS':>9} {'N=2 SPS':>9} {'cost N2/N1':>11}")
-    for env, family in [(args.minigrid, "minigrid"), (args.atari, "atari")]:
-        env_id = R.resolve_env(env, p.error)[0]
-        steps = args.steps if family == "minigrid" else max(args.steps // 2, 20)
-        one, cfg = measure(env_id, family, 1, steps, args.warmup, device)
-        two, _ = measure(env_id, family, 2, steps, args.warmup, device)
-        net = "NatureCNN" if family == "atari" else f"MLP {cfg.hidden_size}"
-        print(f"{env_id:<24} {net:>10} {cfg.batch_size:>5} {one:>9.1f} {two:>9.1f} {one / two:>11.2f}", flush=True)
-    print("# cost N2/N1: time per env step of N=2 relative to N=1")
+    device = torch.device("cpu")
+    print(f"# rde_dqn.py throughput: {machine_line(device)}", flush=True)
+
+    def cartpole(name):
+        if name == "plain":
+            return plain_dqn(steps=args.steps)
+        return script_sps(R, CARTPOLE + ["--total-timesteps", str(1000 + args.steps)], 1000)
+    sps = rounds_table(cartpole, ["plain", "rde_dqn"], args.rounds)
+    print(f"\n## N = 1 against a plain-torch DQN loop: CartPole-v1, 4 x 64 MLP, batch 128, RR 1, {args.steps} steps")
+    print(f"{'round':>5} {'plain SPS':>10} {'rde_dqn SPS':>12} {'rde_dqn/plain':>14}")
+    for i, (a, b) in enumerate(zip(sps["plain"], sps["rde_dqn"]), start=1):
+        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
+    ratios = [b / a for a, b in zip(sps["plain"], sps["rde_dqn"])]
+    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps['rde_dqn']):>12.1f} "
+          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+    print(f"\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
+    print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
+    for task, flags in COST.items():
+        learning_starts = int(flags[flags.index("--learning-starts") + 1])
+        total = learning_starts + (args.cost_steps if "MiniGrid" in task else args.cost_steps // 2)
+
+        def run(n, flags=flags, total=total, learning_starts=learning_starts):
+            return script_sps(R, flags + ["--num-members", str(n), "--total-timesteps", str(total)], learning_starts)
+        sps = rounds_table(run, [1, 2], args.rounds)
+        costs = [a / b for a, b in zip(sps[1], sps[2])]
+        for i, (a, b) in enumerate(zip(sps[1], sps[2]), start=1):
+            print(f"{task:<44} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f}", flush=True)
+        print(f"{task:<44} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
+              f"{statistics.median(costs):>6.2f}", flush=True)
+    print("# N2/N1: time per env step of N = 2 over N = 1")
     if args.memory:
         grown, held, twice, add_us = buffer_memory(100_000, device)
         print(f"# Atari replay buffer, 1e5 transitions: resident memory grew {grown:.0f} MiB (tensors {held:.0f} MiB; "

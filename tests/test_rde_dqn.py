@@ -98,7 +98,7 @@ def test_other_members_are_untouched_by_a_reset():
 @pytest.mark.parametrize("optimizer", ["adam", "rmsprop"])
 def test_reset_clears_the_optimizer_state_of_the_reset_layers_of_member_k_only(optimizer):
     ens, opt = trained(3, optimizer=optimizer)
-    assert [group["params"] for group in opt.param_groups] == [list(layer.parameters()) for layer in ens.q.layers]
+    assert [group["params"] for group in opt.param_groups] == [list(ens.q.parameters())]  # one optimizer, one pass
     before = {id(p): {key: v.clone() for key, v in opt.state[p].items()} for p in opt.state}
     R.reset_member(ens, opt, 1, depth=2)
     for i, layer in enumerate(ens.q.layers):
@@ -119,8 +119,8 @@ def test_reset_layers_go_on_learning_with_a_fresh_optimizer_step(optimizer, firs
     reset layers is a fresh optimizer's (Adam moves every weight by lr, RMSprop by lr / sqrt(1 - alpha)),
     while the layers kept have optimizer history and move differently."""
     ens, opt = trained(2, optimizer=optimizer, lr=1e-3)
-    held = [{id(p) for p in group["params"]} for group in opt.param_groups]
-    assert held == [{id(p) for p in layer.parameters()} for layer in ens.q.layers]
+    held = {id(p) for group in opt.param_groups for p in group["params"]}
+    assert held == {id(p) for p in ens.q.parameters()}
     R.reset_member(ens, opt, 0, depth=2)
     old = [p.detach().clone() for p in ens.q.parameters()]
     R.dqn_update(ens, opt, batch(seed=99), 0.99, 10.0)
