@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 4, Fig. 5b) on 2 CPU cores, in
-# about 45 minutes (measured: 1427 s + 1187 s, README.md): X, SR+X and RDE+X, 3 seeds each, on
+# about 45 minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, on
 #   - Pendulum-v1 with rde_sac.py (SAC),
 #   - CartPole-v1 and MiniGrid-Empty-5x5-v0 with rde_dqn.py (DQN),
 # with resets frequent enough that SR+X is reset 3 times and RDE+X 6 or 7 times per run (T_reset is
@@ -33,8 +33,7 @@ need() {  # need SCRIPT FLAG...
 
 # T_reset is counted in gradient steps of one member: SR+X is reset every T_reset env steps (RR 1) and
 # RDE+X every T_reset / 2, so that at each of RDE's resets the other member has trained for T_reset / 2
-# steps. No run length is a multiple of the reset spacing: a reset at the last step would fall just
-# before the final evaluation.
+# steps. An evaluation at a reset step scores the agent before that reset (every script evaluates first).
 # SAC on Pendulum-v1: 20k steps at RR 1; SR resets at 6k, 12k, 18k; RDE every 3k. lr 1e-3: with 3e-4 a
 # fresh member needed about 5k steps to relearn, so RDE's other member was still poor at each reset.
 SAC_RESET=6000
@@ -46,10 +45,13 @@ CARTPOLE_RESET=8000
 CARTPOLE=(--total-timesteps 30000 --lr 1e-3 --batch-size 64 --exploration-steps 8000 --eval-interval 1000
           --eval-episodes 3)
 # DQN on MiniGrid-Empty-5x5-v0: 30k steps at RR 1, epsilon 0.9 -> 0.05 over the first 8k, a smaller and
-# faster-learning network than Table 8's; SR resets at 8k, 16k, 24k; RDE every 4k.
+# faster-learning network than Table 8's, the paper's reward scale (R_1 = 10, rde_dqn.py's default on MiniGrid);
+# SR resets at 8k, 16k, 24k; RDE every 4k. gamma 0.9, not Table 8's 0.99: at 0.99 DQN solves the room within 4k
+# steps and then loses it in every seed (the first layer's ReLUs die and the start state's Q-values end within
+# 0.004 of each other, so the greedy policy loops), which leaves no policy for a reset to lose.
 MINIGRID_RESET=8000
 MINIGRID=(--total-timesteps 30000 --learning-starts 1000 --hidden-size 64 --batch-size 64 --lr 5e-4
-          --exploration-steps 8000 --target-update-interval 500 --eval-interval 1000 --eval-episodes 10)
+          --exploration-steps 8000 --target-update-interval 500 --eval-interval 1000 --eval-episodes 10 --gamma 0.9)
 
 status=0
 sweep() {  # sweep SUITE ENV RESET_INTERVAL FLAGS...

@@ -25,7 +25,7 @@ ROOT = os.path.dirname(HERE)
 CHECKS = [
     ("rde_sac", "Pendulum-v1", ["--hidden-size", "1024", "--batch-size", "1024"]),
     ("rde_dqn", "CartPole-v1", ["--hidden-size", "256", "--batch-size", "256", "--exploration-steps", "2000"]),
-    ("rde_dqn", "Pong", ["--batch-size", "32"]),
+    ("rde_dqn", "Breakout", ["--batch-size", "32"]),
     ("rde_wcsac", "PendulumSpeedLimit", []),
 ]
 
@@ -46,9 +46,9 @@ def read(run_dir, name, keys=None):
         return [{k: v for k, v in r.items() if k != "SPS" and (keys is None or k in keys)} for r in csv.DictReader(f)]
 
 
-def command(script, task, flags, members, total, run_dir, device):
+def command(script, task, flags, members, total, learning_starts, run_dir, device):
     return [sys.executable, os.path.join(ROOT, f"{script}.py"), "--env", task, *flags, "--num-members", str(members),
-            "--total-timesteps", str(total), "--learning-starts", "1000", "--eval-interval", str(total),
+            "--total-timesteps", str(total), "--learning-starts", str(learning_starts), "--eval-interval", str(total),
             "--eval-episodes", "1", "--checkpoint-interval", str(total // 2), "--no-progress-bar", "--log-dir",
             run_dir, *(["--cuda"] if device == "cuda" else ["--no-cuda"])]
 
@@ -72,7 +72,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", choices=["cuda", "cpu"], default="cuda")
     p.add_argument("--steps", type=int, default=3000, help="env steps of each run after the 1000 random ones")
-    p.add_argument("--quick", action="store_true", help="300 steps, 64-unit networks: a dry run of the commands")
+    p.add_argument("--tasks", nargs="+", default=None, help="only these tasks of the table (default: all)")
+    p.add_argument("--quick", action="store_true",
+                   help="600 steps after 200 random ones, 32-unit networks, batch 16: a dry run of the commands")
     args = p.parse_args(argv)
     import torch
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -81,31 +83,33 @@ def main(argv=None):
         import ale_py  # noqa: F401
         checks = CHECKS
     except ImportError:
-        checks = [c for c in CHECKS if c[1] != "Pong"]
-        print("# ale-py is not installed: the Atari (Pong) row is left out", flush=True)
-    total = 1000 + (300 if args.quick else args.steps)
+        checks = [c for c in CHECKS if c[1] != "Breakout"]
+        print("# ale-py is not installed: the Atari (Breakout) row is left out", flush=True)
+    checks = [c for c in checks if args.tasks is None or c[1] in args.tasks]
+    learning_starts = 200 if args.quick else 1000
+    total = learning_starts + (600 if args.quick else args.steps)
     name = torch.cuda.get_device_name() if args.device == "cuda" else platform.processor() or "cpu"
     print(f"# gpu_check on {args.device} ({name}), torch {torch.__version__}, {datetime.date.today()}, "
-          f"{total - 1000} steps after 1000 random steps, RR 1", flush=True)
+          f"{total - learning_starts} steps after {learning_starts} random steps, RR 1", flush=True)
     print(f"{'script':<10} {'task':<20} {'network':<16} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'resume':>22}",
           flush=True)
     work = tempfile.mkdtemp(prefix="gpu_check_")
     try:
         for script, task, flags in checks:
             if args.quick:
-                flags = [*flags, "--hidden-size", "64", "--batch-size", "64"] if task != "Pong" else flags
+                flags = [*flags, "--hidden-size", "32", "--batch-size", "16"]
             sps = {}
             for members in (1, 2):
                 run_dir = os.path.join(work, f"{script}_{task}_{members}")
-                r = subprocess.run(command(script, task, flags, members, total, run_dir, args.device),
+                r = subprocess.run(command(script, task, flags, members, total, learning_starts, run_dir, args.device),
                                    capture_output=True, text=True)
                 if r.returncode:
                     print(f"# {script} {task} N={members} failed: {r.stderr.strip()[-500:]}", flush=True)
                     sps[members] = float("nan")
                     continue
-                sps[members] = steps_per_second(run_dir, 1000)
+                sps[members] = steps_per_second(run_dir, learning_starts)
             whole, cut = os.path.join(work, f"{script}_{task}_2"), os.path.join(work, f"{script}_{task}_2_killed")
-            rc = killed_and_resumed(command(script, task, flags, 2, total, cut, args.device), cut)
+            rc = killed_and_resumed(command(script, task, flags, 2, total, learning_starts, cut, args.device), cut)
             logs = ["progress.csv", "evals.csv", "resets.csv"]
             if rc:
                 resume = f"FAILED ({rc})"
@@ -116,8 +120,8 @@ def main(argv=None):
                 resume = "same schedule"  # the values differ: nondeterministic kernels
             else:
                 resume = "schedule differs"
-            net = "NatureCNN" if task == "Pong" else "MLP " + (flags[flags.index("--hidden-size") + 1]
-                                                               if "--hidden-size" in flags else "256")
+            hidden = [value for flag, value in zip(flags, flags[1:]) if flag == "--hidden-size"]  # argparse: the last
+            net = "NatureCNN" if task == "Breakout" else f"MLP {hidden[-1] if hidden else 256}"
             print(f"{script:<10} {task:<20} {net:<16} {sps[1]:>8.1f} {sps[2]:>8.1f} {sps[1] / sps[2]:>6.2f} "
                   f"{resume:>22}", flush=True)
     finally:

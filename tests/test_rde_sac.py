@@ -332,3 +332,9 @@ def test_unknown_env_answers_with_the_closest_names(tmp_path, name, close):
     line = r.stderr.strip()
     assert r.returncode == 2 and "\n" not in line and f"unknown environment '{name}' (did you mean {close}" in line
     assert len(line) < 400  # the closest names, not the list of every task
+
+
+@pytest.mark.parametrize("env, lr", [("humanoid-run", 1e-4), ("dm_control/humanoid-run-v0", 1e-4),
+                                     ("cheetah-run", 3e-4), ("Pendulum-v1", 3e-4)])
+def test_the_learning_rate_default_is_table_4s_for_the_resolved_task(env, lr):
+    assert R.parse_args(["--env", env]).lr == lr

@@ -1,0 +1,30 @@
+"""The shell tools a user runs before the scripts: setup_safety.sh (the safety stack) and the prepared GPU check."""
+import os
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def test_setup_safety_without_python_3_10_says_so_in_one_line(tmp_path):
+    env = {**os.environ, "PYTHON310": str(tmp_path / "no-python3.10"), "VENV": str(tmp_path / "venv")}
+    r = subprocess.run(["bash", os.path.join(ROOT, "setup_safety.sh")], capture_output=True, text=True, env=env,
+                       timeout=60)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "needs Python 3.10" in lines[0], r.stderr
+    assert not os.path.exists(tmp_path / "venv")
+
+
+def test_the_gpu_check_runs_its_commands_here_on_the_cpu(tmp_path):
+    """The same commands as on a GPU (N = 1 and 2, a kill and --resume), tiny, on the CPU: it must be ready to run
+    the first time a GPU is lent."""
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "gpu_check.py"), "--device", "cpu",
+                        "--quick", "--tasks", "Pendulum-v1", "CartPole-v1", "PendulumSpeedLimit"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=900,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [line.split() for line in r.stdout.splitlines() if line.startswith("rde_")]
+    assert [row[0] for row in rows] == ["rde_sac", "rde_dqn", "rde_wcsac"]  # (the Atari row: same code, slower)
+    for row in rows:
+        assert float(row[-4]) > 0 and float(row[-3]) > 0, row  # N=1 and N=2 steps/s
+        assert row[-2:] == ["identical", "logs"], row  # the killed-and-resumed run wrote the uninterrupted logs
