@@ -99,7 +99,8 @@ def parse_args(argv=None):
     def per_task(name):  # the help text of a flag whose default is picked from --env
         return "; per task: " + ", ".join(f"{family} {DEFAULTS[family][name]}" for family in DEFAULTS)
     g = p.add_argument_group("experiment")
-    g.add_argument("--env", "--env-id", dest="env", default="MiniGrid-FourRooms-v0", help="Atari-100k game (Pong, MsPacman, ...) or ALE id; "
+    g.add_argument("--env", "--env-id", dest="env", default="MiniGrid-FourRooms-v0",
+                   help="Atari-100k game (Pong, MsPacman, ...) or ALE id; "
                    "MiniGrid task (Table 8) or id; or a gymnasium id with discrete actions (CartPole-v1)")
     g.add_argument("--exp-name", default="rde_dqn", help="name used in the default run folder")
     g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
@@ -108,7 +109,8 @@ def parse_args(argv=None):
                    help="set torch.backends.cudnn.deterministic")
     g.add_argument("--total-timesteps", type=integer, help="environment steps" + per_task("total_timesteps"))
     g = p.add_argument_group("DQN (per-task defaults: Table 7 for Atari-100k, Table 8 for MiniGrid)")
-    g.add_argument("--learning-starts", type=integer, help="initial steps of random actions" + per_task("learning_starts"))
+    g.add_argument("--learning-starts", type=integer,
+                   help="initial steps of random actions" + per_task("learning_starts"))
     g.add_argument("--batch-size", type=integer, help="minibatch size" + per_task("batch_size"))
     g.add_argument("--buffer-size", type=integer, help="replay buffer capacity" + per_task("buffer_size"))
     g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
@@ -920,7 +922,8 @@ def main(argv=None):
                 chosen_counts[chosen] += 1
             # Alg. 1: execute a_t, store the transition in D (clipped reward, life-loss terminal on Atari).
             next_obs, reward, terminated, truncated, info = env.step(action)
-            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari, args.reward_scale)
+            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari,
+                                                  args.reward_scale)
             lives = info.get("lives")
             rb.add(obs, action, learn_reward, terminal, next_obs, terminated or truncated)
             obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1

@@ -75,7 +75,8 @@ def parse_args(argv=None):
     g = p.add_argument_group("experiment")
     g.add_argument("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0",
                    help=f"a Safety-Gymnasium id (the paper's: {', '.join(PAPER_TASKS)}; needs the safety stack), a "
-                        f"built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id (cost 0)")
+                        f"built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id "
+                        f"(cost 0)")
     g.add_argument("--exp-name", default="rde_wcsac", help="name used in the default run folder")
     g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
     g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
@@ -280,7 +281,8 @@ def resolve_env_id(name, error):
         error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
               f"{name}-v1) can be taken for it")
     else:
-        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe or []), *(i for i in gym.registry if not i.startswith("Safety"))]
+        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe or []),
+                 *(i for i in gym.registry if not i.startswith("Safety"))]
         error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
               f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
               f"gymnasium id with continuous actions")

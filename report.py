@@ -3,14 +3,14 @@
 Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble
 Agents", NeurIPS 2023. Reads the run folders that rde_sac.py, rde_dqn.py and rde_wcsac.py write
 (config.json, evals.csv, progress.csv, resets.csv) and writes into --out:
-    curves_<task>_rr<RR>.png                evaluation return (and cost) against environment steps (Fig. 4, 7)
-    p_select_<task>_rr<RR>_<method>.png     empirical selection probability of each member (Fig. 5b)
+    curves_<task>_rr<RR>.png                evaluation return (and cost) against environment steps (Fig. 3, 6)
+    p_select_<task>_rr<RR>_<method>.png     empirical selection probability of each member (Fig. 4b)
     collapse.md, collapse_resets.csv         retention of the normalised return after each reset
-    iqm_<X>.png, iqm.md, scores_<X>.md       IQM with stratified-bootstrap intervals (Fig. 3), per-task tables
+    iqm_<X>.png, iqm.md, scores_<X>.md       IQM with stratified-bootstrap intervals (Fig. 2), per-task tables
     report.md                                all of it on one page
 
     python report.py runs/ --out report/
-    python report.py runs/minigrid --normalise raw      # Fig. 3c: MiniGrid's IQM is of raw returns
+    python report.py runs/minigrid --normalise raw      # Fig. 2c: MiniGrid's IQM is of raw returns
     python report.py runs/dmc --label-by reset_interval # keeps runs with other reset intervals apart
 """
 import argparse
@@ -46,8 +46,8 @@ def parse_args(argv=None):
     p.add_argument("--random-scores", default=None,
                    help="CSV with columns task,score: a random policy's return per task (overrides the other sources)")
     p.add_argument("--normalise", choices=["base", "base-random", "raw"], default="base",
-                   help="IQM scores: divided by the base algorithm X at RR 1 (Fig. 3a-b), (score - random) / "
-                        "(X at RR 1 - random), or raw returns (Fig. 3c, MiniGrid)")
+                   help="IQM scores: divided by the base algorithm X at RR 1 (Fig. 2a-b), (score - random) / "
+                        "(X at RR 1 - random), or raw returns (Fig. 2c, MiniGrid)")
     p.add_argument("--last-evals", type=int, default=1, help="a run's score is the mean of its last K evaluations")
     p.add_argument("--collapse-below", type=float, default=0.5, help="a reset whose retention is below this collapsed")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (bands and intervals)")
@@ -333,7 +333,7 @@ def run_score(run, last_evals):
 
 
 def base_normalisers(algo, tasks, scores, randoms, mode):
-    """Per task, the map of a score to Fig. 3's normalised score, and a note where the task departs.
+    """Per task, the map of a score to Fig. 2's normalised score, and a note where the task departs.
     'base': score / mean of X at RR 1 (the paper); where that mean is <= 0 (negative returns) the ratio
     means nothing, so that task falls back to 'base-random': (score - random) / (X at RR 1 - random)."""
     if mode == "raw":
@@ -441,7 +441,7 @@ def progress_matrix(runs, column, points=200):
 
 
 def plot_curves(plt, path, task, rr, by_method, args):
-    """Fig. 4 (and Fig. 7 for safe runs): mean over seeds, 95% bootstrap band, dashed lines at resets."""
+    """Fig. 3 (and Fig. 6 for safe runs): mean over seeds, 95% bootstrap band, dashed lines at resets."""
     safe = any(r["safe"] for runs in by_method.values() for r in runs)
     panels = [("evals", "return_mean", "evaluation return")]
     if safe:
@@ -487,7 +487,7 @@ def plot_curves(plt, path, task, rr, by_method, args):
 
 
 def binned_p_select(progress, num_members, total, bins):
-    """Fraction of policy steps in which member k's proposal was taken, per time bin (Fig. 5b): each
+    """Fraction of policy steps in which member k's proposal was taken, per time bin (Fig. 4b): each
     progress row covers the steps since the row before, so rows are weighted by their step counts."""
     columns = [f"p_select_{k}" for k in range(num_members)]
     edges = np.linspace(0, total, bins + 1)
@@ -534,7 +534,7 @@ def plot_p_select(plt, path, task, rr, label, runs, args):
 
 
 def plot_iqm(plt, path, algo, rows, ylabel, args):
-    """Fig. 3: IQM against the replay ratio, one line per method, 95% stratified-bootstrap intervals."""
+    """Fig. 2: IQM against the replay ratio, one line per method, 95% stratified-bootstrap intervals."""
     rrs = sorted({r["rr"] for r in rows})
     labels = sorted({r["method"] for r in rows}, key=method_order)
     fig, ax = plt.subplots(figsize=(4.2, 3.2))
@@ -597,7 +597,7 @@ def report(args):
                 "resets": len(r["resets"]), "score": run_score(r, args.last_evals)} for r in runs],
               ["dir", "algo", "method", "task", "rr", "seed", "total", "complete", "resets", "score"])
 
-    # --- IQM (Fig. 3) and the per-task tables laid out like the appendix's Atari and MiniGrid tables
+    # --- IQM (Fig. 2) and the per-task tables laid out like the appendix's Atari and MiniGrid tables
     scores = {}
     for (task, method, rr), rs in group(runs, "task", "method", "rr").items():
         scores[(task, method, rr)] = [run_score(r, args.last_evals) for r in rs]
@@ -650,7 +650,7 @@ def report(args):
             labels = sorted({r["method"] for r in mine}, key=method_order)
             cell = {(r["method"], r["rr"]): f"{r['iqm']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] ({r['runs']}/{r['tasks']})"
                     for r in mine}
-            text = (f"## {algo}: IQM over runs and tasks (Fig. 3)\n\n{ylabel}; 95% stratified-bootstrap interval "
+            text = (f"## {algo}: IQM over runs and tasks (Fig. 2)\n\n{ylabel}; 95% stratified-bootstrap interval "
                     f"({args.reps} resamples); (runs/tasks).\n\n"
                     + md_table(["Method"] + [f"RR {rr_text(rr)}" for rr in rrs],
                                [[m] + [cell.get((m, rr), "–") for rr in rrs] for m in labels]))
@@ -664,7 +664,7 @@ def report(args):
             for r in safe_runs:
                 final_cost = float(r["progress"]["cumulative_cost"][-1])
                 cost.setdefault((r["task"], r["rr"], r["method"]), []).append(final_cost)
-            text = (f"## {algo}: cumulative training cost per task (Fig. 7, second row)\n\nMean over seeds of the "
+            text = (f"## {algo}: cumulative training cost per task (Fig. 6, second row)\n\nMean over seeds of the "
                     "cumulative cost of all training episodes at the end of the run.\n\n"
                     + md_table(header, [[t] + [fmt(float(np.mean(cost[(t, rr, m)]))) if (t, rr, m) in cost else "–"
                                                for rr, m in cols] for t in tasks]))
@@ -715,11 +715,11 @@ def report(args):
         overall.append([method, len(rows), len(ok), fmt(float(np.median(ok)), 2) if len(ok) else "–",
                         f"{int((ok < args.collapse_below).sum())}/{len(ok)}"])
     window = f"{args.window} env steps or the next reset, whichever comes first" if args.window else "the next reset"
-    text = ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return after the reset, up "
-            f"to {window}, divided by the last normalised evaluation return before it (1 = nothing lost, 0 = back to "
-            "random); an evaluation at the step of a reset measures the agent before it (the scripts evaluate before "
-            f"the resets of a step). Collapsed = retention below {args.collapse_below:g}. Resets without an evaluation "
-            "before them "
+    text = ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return after the "
+            f"reset, up to {window}, divided by the last normalised evaluation return at or before it (1 = nothing "
+            "lost, 0 = back to random); an evaluation at the step of a reset measures the agent before it (the "
+            f"scripts evaluate before the resets of a step). Collapsed = retention below {args.collapse_below:g}. "
+            "Resets without an evaluation before them "
             "or in their window, or with a return at the random level before them, are not measurable.\n\n"
             "Median per method, all tasks:\n\n"
             + md_table(["Method", "resets", "measurable", "median retention", "collapsed"], overall)
@@ -735,7 +735,7 @@ def report(args):
             run_rows))
     page.append(text)
 
-    # --- learning curves (Fig. 4) and selection probabilities (Fig. 5b)
+    # --- learning curves (Fig. 3) and selection probabilities (Fig. 4b)
     if plt:
         page.append("## Learning curves\n\nMean over seeds, 95% bootstrap band over seeds, dashed lines at the "
                     "resets (in the colour of the method).\n")
@@ -747,7 +747,7 @@ def report(args):
         ensembles = [(k, g) for k, g in sorted(group(runs, "task", "rr", "method").items())
                      if int(g[0]["config"]["num_members"]) > 1 and any("p_select_0" in r["progress"] for r in g)]
         if ensembles:
-            page.append("## Empirical selection probability (Fig. 5b)\n\nFraction of the policy's steps in which each "
+            page.append("## Empirical selection probability (Fig. 4b)\n\nFraction of the policy's steps in which each "
                         f"member's proposal was taken, in {args.bins} time bins, mean over seeds; dashed lines at that "
                         "member's resets.\n")
         for (task, rr, method), rs in ensembles:
@@ -763,8 +763,9 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         out = report(args)
-    except ReportError as e:
-        sys.exit(f"report.py: error: {e}")
+    except ReportError as e:  # bad input found while reading the runs: one line and exit status 2, as argparse's
+        print(f"report.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
     print(f"report.py: wrote {out}/report.md", file=sys.stderr)
     return out
 

@@ -5,7 +5,7 @@ NeurIPS 2023, Sec. 4-5: every task of a suite x the methods X, SR+X, RDE+X x the
 five seeds. Each run gets a fixed folder, <root>/<suite>/<env>/<method>_rr<RR>/seed<S>, passed to the
 script as --log-dir, so that a sweep started again skips what is complete and reruns what was cut off.
 
-    python sweep.py --suite dmc                                   # print the 135 commands of Fig. 3a
+    python sweep.py --suite dmc                                   # print the 135 commands of Fig. 2a
     python sweep.py --suite minigrid --run --workers 2            # run them here, 2 at a time
     python sweep.py --suite atari --slurm atari.sbatch --partition gpu --gpus 1 --time 12:00:00
     python sweep.py --suite dmc --envs Pendulum-v1 --seeds 1 2 --run -- --total-timesteps 20000
@@ -25,15 +25,15 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # The suites of the paper: script, tasks and replay ratios.
 SUITES = {
-    "dmc": {"script": "rde_sac.py", "base": "SAC", "rrs": [1, 2, 4],  # Table 5, Fig. 3a
+    "dmc": {"script": "rde_sac.py", "base": "SAC", "rrs": [1, 2, 4],  # Table 5, Fig. 2a
             "envs": ["acrobot-swingup", "cheetah-run", "finger-turn_hard", "fish-swim", "hopper-hop",
                      "humanoid-run", "quadruped-run", "swimmer-swimmer15", "walker-run"]},
-    "atari": {"script": "rde_dqn.py", "base": "DQN", "rrs": [1, 2, 4],  # the 26 games of Atari-100k, Fig. 3b
+    "atari": {"script": "rde_dqn.py", "base": "DQN", "rrs": [1, 2, 4],  # the 26 games of Atari-100k, Fig. 2b
               "envs": ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone", "Boxing", "Breakout",
                        "ChopperCommand", "CrazyClimber", "DemonAttack", "Freeway", "Frostbite", "Gopher", "Hero",
                        "Jamesbond", "Kangaroo", "Krull", "KungFuMaster", "MsPacman", "Pong", "PrivateEye", "Qbert",
                        "RoadRunner", "Seaquest", "UpNDown"]},
-    "minigrid": {"script": "rde_dqn.py", "base": "DQN", "rrs": [0.5, 1, 2],  # Table 8, Fig. 3c
+    "minigrid": {"script": "rde_dqn.py", "base": "DQN", "rrs": [0.5, 1, 2],  # Table 8, Fig. 2c
                  "envs": ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "MiniGrid-SimpleCrossingS9N1-v0",
                           "MiniGrid-FourRooms-v0", "MiniGrid-LavaGapS7-v0"]},
     # Sec. 5, Fig. 6: Safety Gym's PointGoal, PointButton and CarGoal, on the safety stack (setup_safety.sh:

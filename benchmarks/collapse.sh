@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 4, Fig. 5b) on 2 CPU cores, in
+# The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 3, Fig. 4b) on 2 CPU cores, in
 # about 45 minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, on
 #   - Pendulum-v1 with rde_sac.py (SAC),
 #   - CartPole-v1 and MiniGrid-Empty-5x5-v0 with rde_dqn.py (DQN),
@@ -12,7 +12,7 @@
 # Runs already complete are skipped (sweep.py), so an interrupted reproduction continues where it stopped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-PYTHON=${PYTHON:-python}
+PYTHON=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # the main stack's
 ROOT=${ROOT:-runs/collapse}
 OUT=${OUT:-docs/collapse}
 SEEDS=${SEEDS:-1 2 3}

@@ -80,7 +80,7 @@ def main(argv=None):
     if args.device == "cuda" and not torch.cuda.is_available():
         p.error("no CUDA device here; --device cpu runs the same commands on the CPU")
     try:
-        import ale_py  # noqa: F401
+        import ale_py  # noqa: F401  (the Atari row needs it)
         checks = CHECKS
     except ImportError:
         checks = [c for c in CHECKS if c[1] != "Breakout"]

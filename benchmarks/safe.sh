@@ -10,7 +10,7 @@
 # Runs already complete are skipped (sweep.py), so an interrupted reproduction continues where it stopped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
-PYTHON=${PYTHON:-python}                        # the main stack's: sweep.py and report.py
+PYTHON=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # main stack: sweep, report
 SAFETY_PYTHON=${SAFETY_PYTHON:-.venv-safety/bin/python}
 ROOT=${ROOT:-runs/safe-mini}
 OUT=${OUT:-docs/safe}

@@ -1,7 +1,8 @@
 """rde_sac.py's and rde_wcsac.py's speed, measured side by side in one run: rde_sac.py at N = 1 against a
 plain-torch SAC loop of the same networks, batch and schedule (benchmarks/plain_loops.py), and the cost of
 N = 2 over N = 1 at 256 units for both scripts. Steps per second are the script's own (its progress.csv,
-evaluation left out), after learning starts; settings alternate round by round.
+evaluation left out), after learning starts; settings alternate round by round. Last, one gradient step of
+Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes): what paper scale costs here.
 
     python benchmarks/throughput.py                  # about 8 minutes on 2 CPU cores
     python benchmarks/throughput.py --rounds 1
@@ -10,7 +11,9 @@ import argparse
 import os
 import statistics
 import sys
+import time
 
+import numpy as np
 import torch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -61,6 +64,24 @@ def main(argv=None):
         print(f"{name:<34} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
               f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f}", flush=True)
     print("# N2/N1: time per env step of N = 2 over N = 1")
+    seconds = paper_scale_step()
+    print(f"\n## Table 4's RDE+SAC (N = 2, 2 x 1024 units, batch 1024, humanoid-run: obs 67, action 21)\n"
+          f"{seconds:.2f} s per gradient step: RR 4's 4e6 gradient steps take {4e6 * seconds / 86400:.0f} days")
+
+
+def paper_scale_step(steps=5):
+    """Seconds per sac_update at Table 4's sizes, the median of `steps` after two warm-up steps."""
+    ens = rde_sac.Ensemble(2, 67, 21, 1024, -np.ones(21), np.ones(21), 1.0)
+    optimizers, rb = rde_sac.make_optimizers(ens, 1e-4), rde_sac.ReplayBuffer(5000, 67, 21, "cpu")
+    rng = np.random.default_rng(0)
+    for _ in range(5000):
+        rb.add(rng.standard_normal(67), rng.uniform(-1, 1, 21), 0.0, rng.standard_normal(67), False)
+    times = []
+    for i in range(steps + 2):
+        start = time.perf_counter()
+        rde_sac.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times[2:])
 
 
 if __name__ == "__main__":

@@ -75,7 +75,7 @@ def main(argv=None):
     ratios = [b / a for a, b in zip(sps["plain"], sps["rde_dqn"])]
     print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps['rde_dqn']):>12.1f} "
           f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
-    print(f"\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
+    print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
     print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
     for task, flags in COST.items():
         learning_starts = int(flags[flags.index("--learning-starts") + 1])

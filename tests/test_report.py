@@ -346,12 +346,13 @@ def test_figures_label_every_axis_mark_the_resets_and_draw_the_cost_limit(hand_m
     assert allowed and allowed[0][1] == [0.0, 25.0 * 1000 / 1000]  # 25 per 1000-step episode over 1000 steps
 
 
-def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, monkeypatch):
+def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
     with pytest.raises(SystemExit) as e:
         REP.main([str(hand_made), "--out", str(tmp_path / "out")])
-    assert str(e.value) == ("report.py: error: figures need matplotlib: pip install -r requirements-report.txt "
-                            "(or --no-figures for the tables alone)")
+    assert e.value.code == 2 and capsys.readouterr().err.strip().splitlines()[-1] == (
+        "report.py: error: figures need matplotlib: pip install -r requirements-report.txt "
+        "(or --no-figures for the tables alone)")
 
 
 def test_every_run_left_out_is_named_with_why(hand_made, tmp_path, capsys):
@@ -395,15 +396,17 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     good = write_run(tmp_path / "good", {}, [(100, 1.0)])
     cases.append(([str(good), "--random-scores", str(table)], "need columns task,score"))
     for argv, message in cases:
+        capsys.readouterr()
         with pytest.raises(SystemExit) as e:
             REP.main(argv + ["--out", str(tmp_path / "out"), "--no-figures"])
-        assert message in str(e.value) and str(e.value).startswith("report.py: error:"), (argv, e.value)
-        assert "\n" not in str(e.value)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1, (argv, err)
+        assert message in err[0] and err[0].startswith("report.py: error:"), (argv, err)
 
 
 def test_bad_input_from_the_command_line_exits_with_one_line(tmp_path):
     r = run_cli("report", str(tmp_path), "--out", str(tmp_path / "out"), cwd=tmp_path)
-    assert r.returncode == 1 and r.stderr.strip().count("\n") == 0 and "no run folders" in r.stderr
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "no run folders" in r.stderr
     r = run_cli("report", str(tmp_path), "--window", "0", cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.startswith("report.py: error: --window must be >= 1")
 
