@@ -69,16 +69,16 @@ ATARI_100K = ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone"
 RESET_INTERVAL_40K = {"Assault", "Asterix", "BattleZone", "Boxing", "CrazyClimber", "Freeway", "Frostbite", "Krull",
                       "MsPacman", "Qbert", "Seaquest", "UpNDown"}  # Table 6; the other 14 games: 8e4
 RESET_LAST_2 = {"Amidar", "Asterix", "BankHeist", "Freeway", "Frostbite", "Gopher", "Hero", "Kangaroo", "Pong"}
-# The five MiniGrid tasks of Table 8 (Sec. A.3 lists SimpleCrossingS9N1 twice; the fifth is LavaGapS7).
+# The five MiniGrid tasks of Table 8 (App. B.3 lists SimpleCrossingS9N1 twice; the fifth is LavaGapS7).
 MINIGRID_TASKS = ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "MiniGrid-SimpleCrossingS9N1-v0",
                   "MiniGrid-FourRooms-v0", "MiniGrid-LavaGapS7-v0"]
 NUM_LAYERS = 5  # both Q-networks: Nature CNN (3 conv + 2 linear) for Atari, 5-layer MLP otherwise (Sec. 4.1)
-DEFAULTS = {  # per family, for every flag the user did not give (README: the choices where the paper is silent)
+DEFAULTS = {  # per family, for every flag the user did not give (docs/rde_dqn.md: where the paper is silent)
     # Table 7; not in the paper: end_e 0.01 (DrQ-epsilon's, Atari-100k), eval_interval
     "atari": dict(total_timesteps=100_000, learning_starts=10_000, batch_size=32, buffer_size=100_000, lr=1e-4,
                   optimizer="adam", hidden_size=512, tau=0.005, target_update_interval=1, start_e=1.0, end_e=0.01,
                   exploration_steps=10_000, eval_interval=25_000, checkpoint_interval=25_000, reward_scale=1.0),
-    # Table 8 and Sec. A.3 (R_1 = 10: MiniGrid's reward x 10); not in the paper: learning_starts, hidden_size,
+    # Table 8 and App. B.3 (R_1 = 10: MiniGrid's reward x 10); not in the paper: learning_starts, hidden_size,
     # reset_depth (Sec. 4.3's reset-all), eval_interval
     "minigrid": dict(total_timesteps=1_000_000, learning_starts=10_000, batch_size=256, buffer_size=500_000, lr=1e-4,
                      optimizer="rmsprop", hidden_size=256, tau=1.0, target_update_interval=1000, start_e=0.9,
@@ -121,7 +121,7 @@ def parse_args(argv=None):
     g.add_argument("--optimizer", choices=["adam", "rmsprop"], help="optimizer" + per_task("optimizer"))
     g.add_argument("--max-grad-norm", type=float, default=10.0, help="clip each member's gradient norm (Table 7)")
     g.add_argument("--reward-scale", type=float, help="factor on the reward the learner sees (returns are logged "
-                   "unscaled)" + per_task("reward_scale") + " (Sec. A.3: R_1 = 10)")
+                   "unscaled)" + per_task("reward_scale") + " (App. B.3: R_1 = 10)")
     g.add_argument("--hidden-size", type=integer, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
     g.add_argument("--start-e", type=float, help="initial epsilon" + per_task("start_e"))
     g.add_argument("--end-e", type=float, help="final epsilon" + per_task("end_e"))
@@ -169,7 +169,8 @@ def parse_args(argv=None):
         if config.get("script") != "rde_dqn":
             p.error(f"--resume {args.resume}: not a run of rde_dqn.py")
         config.pop("device", None)
-        args = argparse.Namespace(**{**config, "resume": args.resume, "cuda": args.cuda,
+        # flags newer than the run take their defaults
+        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
                                      "progress_bar": args.progress_bar})
 
     args.env_id, args.family = resolve_env(args.env, p.error)
@@ -321,7 +322,7 @@ def episode_seed(*keys):
 def for_learning(reward, terminated, lives, prev_lives, atari, reward_scale):
     """What the learner sees of a step: on Atari the reward clipped to [-1, 1] and a terminal on each life
     lost (Table 7), while episodes, returns and the environment itself stay whole games; elsewhere the reward
-    times --reward-scale (MiniGrid: 10, Sec. A.3's R_1 = 10), while returns are logged on the task's own scale."""
+    times --reward-scale (MiniGrid: 10, App. B.3's R_1 = 10), while returns are logged on the task's own scale."""
     if not atari:
         return float(reward) * reward_scale, bool(terminated)
     return float(np.clip(reward, -1.0, 1.0)), bool(terminated or (lives is not None and lives < prev_lives))
@@ -822,7 +823,7 @@ def save_model(path, ens, args):
 
 def speed_note(seconds_per_step, steps_left, device, quick_run):
     """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (Table 4's networks: about 0.44 s per gradient step on 2 cores), so there it says so."""
+    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
     seconds = seconds_per_step * steps_left
     days = int(seconds // 86400)
     eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600

@@ -120,7 +120,8 @@ def parse_args(argv=None):
         if config.get("script") != "rde_sac":
             p.error(f"--resume {args.resume}: not a run of rde_sac.py")
         config.pop("device", None)
-        args = argparse.Namespace(**{**config, "resume": args.resume, "cuda": args.cuda,
+        # flags newer than the run take their defaults
+        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
                                      "progress_bar": args.progress_bar})
 
     positive = ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
@@ -618,7 +619,7 @@ def save_model(path, ens, args):
 
 def speed_note(seconds_per_step, steps_left, device, quick_run):
     """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (Table 4's networks: about 0.44 s per gradient step on 2 cores), so there it says so."""
+    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
     seconds = seconds_per_step * steps_left
     days = int(seconds // 86400)
     eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600

@@ -144,7 +144,8 @@ def parse_args(argv=None):
         if config.get("script") != "rde_wcsac":
             p.error(f"--resume {args.resume}: not a run of rde_wcsac.py")
         config.pop("device", None)
-        args = argparse.Namespace(**{**config, "resume": args.resume, "cuda": args.cuda,
+        # flags newer than the run take their defaults
+        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
                                      "progress_bar": args.progress_bar})
 
     positive = ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
@@ -674,8 +675,9 @@ def lambda_loss(ens, cvar, budget):
 def multiplier_step(ens, optimizer, cvar, budget):
     """One step of the multipliers: Adam on lambda_loss, then projected onto lambda >= 0 (the projected dual
     ascent of the Lagrangian method, e.g. Stooke et al., ICML 2020). WCSAC's code trains softplus(raw) instead;
-    under budget raw drifts without bound (-24 after 2e5 steps) and lambda then needs ~1e5 steps over budget to
-    come back. Projected, lambda rests at 0 while the constraint holds and rises as soon as it does not."""
+    under budget raw drifts without bound (-24 after 2e5 steps) and lambda then needs ~4e5 steps over budget to
+    come back (benchmarks/multiplier.py). Projected, lambda rests at 0 while the constraint holds and rises as
+    soon as it does not."""
     optimizer.zero_grad(set_to_none=True)
     lambda_loss(ens, cvar, budget).sum().backward()
     optimizer.step()
@@ -820,7 +822,7 @@ def save_model(path, ens, args):
 
 def speed_note(seconds_per_step, steps_left, device, quick_run):
     """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (Table 4's networks: about 0.44 s per gradient step on 2 cores), so there it says so."""
+    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
     seconds = seconds_per_step * steps_left
     days = int(seconds // 86400)
     eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600

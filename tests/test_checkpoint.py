@@ -1,7 +1,9 @@
 """Checkpoints and --resume: a run killed after a checkpoint and resumed writes the same logs as an
 uninterrupted run; checkpoints are atomic; bad checkpoints exit with one line; runs are deterministic."""
 import hashlib
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -116,6 +118,19 @@ def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(r
     uninterrupted = logs(run_dir)
     load(script).main(["--resume", run_dir, "--no-progress-bar"])  # rewinds to the checkpoint, runs the rest again
     assert logs(run_dir) == uninterrupted
+
+
+def test_a_run_from_before_a_flag_existed_resumes_with_that_flags_default(reference, tmp_path):
+    """config.json of an older run lacks the flags added since; --resume gives them their defaults."""
+    script, ref_dir = reference
+    run_dir = str(tmp_path / "older")
+    shutil.copytree(ref_dir, run_dir)
+    config = json.load(open(os.path.join(run_dir, "config.json")))
+    for newer in ["overwrite", "reward_scale", "entropy_constraint"]:
+        config.pop(newer, None)
+    json.dump(config, open(os.path.join(run_dir, "config.json"), "w"))
+    load(script).main(["--resume", run_dir, "--no-progress-bar"])
+    assert logs(run_dir) == logs(ref_dir)
 
 
 def test_resume_without_the_buffer_runs_on(reference, tmp_path):
