@@ -257,8 +257,8 @@ def steps_until_lambda_reacts(steps_under_budget, budget=2.5, lr=1e-3):
 
 def test_lambda_rests_at_zero_under_budget_and_reacts_in_bounded_steps_once_over_it():
     """The multiplier is projected onto lambda >= 0 after each Adam step: a long stretch under budget leaves it
-    at 0, not at a value it takes ~1e5 steps to climb back from (softplus(raw) with raw drifting down), and its
-    reaction once the CVaR exceeds d does not grow with the length of that stretch."""
+    at 0, not at a value it takes ~4e5 steps (benchmarks/multiplier.py) to climb back from (softplus(raw) with
+    raw drifting down), and its reaction once the CVaR exceeds d does not grow with the length of that stretch."""
     short, long_ = steps_until_lambda_reacts(1_000), steps_until_lambda_reacts(20_000)
     assert short[0] == long_[0] == 0.0
     assert short[1] <= 200 and long_[1] <= 200, (short, long_)

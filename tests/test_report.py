@@ -191,7 +191,7 @@ def test_bootstrap_interval_narrows_with_more_runs_and_covers_the_point():
 
 
 def test_agrees_with_rliable_where_it_imports():
-    try:  # rliable 1.2.0 fails to import beside pandas 3 (its dependency arch); see README.md (report.py, rliable)
+    try:  # rliable 1.2.0 fails to import beside pandas 3 (its dependency arch); see docs/report.md (rliable)
         from rliable import library as rly, metrics
     except Exception:
         pytest.skip("rliable is not importable here")

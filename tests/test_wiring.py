@@ -87,11 +87,19 @@ def stored_terminals(script, run_dir):
 
 # ----------------------------------------------------------------------------- the order of Alg. 1 in a step
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_an_evaluation_at_a_reset_step_scores_the_agent_before_that_reset(script, tmp_path):
+def test_an_evaluation_at_a_reset_step_scores_the_agent_before_that_reset(script, tmp_path, monkeypatch):
     """SR+X (one member reset every 400 steps) and X (never reset) are the same run up to and including step
     400: evaluation, checkpoint and model come before the resets of their step, so the score at a reset step is
-    the trained agent's; after it, the reset shows."""
+    the trained agent's; after it, the reset shows. A spy on evaluate records the weights it was handed, since
+    on a task this short a fresh agent can score what a trained one does."""
     R = load(script)
+    evaluate, evaluated = R.evaluate, {}
+
+    def spy(ens, *args):
+        evaluated.setdefault(args[-1], []).append(torch.cat([p.detach().flatten() for p in ens.parameters()]))
+        return evaluate(ens, *args)
+
+    monkeypatch.setattr(R, "evaluate", spy)
     base, sr = str(tmp_path / "x"), str(tmp_path / "sr")
     flags = tiny(script, "--total-timesteps", 800, "--eval-interval", 200, "--num-members", 1)
     R.main(flags + ["--reset-interval", "0", "--log-dir", base])
@@ -100,6 +108,10 @@ def test_an_evaluation_at_a_reset_step_scores_the_agent_before_that_reset(script
     evals_base, evals_sr = logs(base, "evals.csv"), logs(sr, "evals.csv")
     assert [e["global_step"] for e in evals_sr] == ["200", "400", "600", "800"]
     assert evals_sr[:2] == evals_base[:2]  # up to and including the reset step
+    assert sorted(evaluated) == [200, 400, 600, 800] and all(len(v) == 2 for v in evaluated.values())
+    for step in (200, 400):  # the agent evaluated at the reset step is the trained one, not the reset one
+        assert torch.equal(evaluated[step][0], evaluated[step][1])
+    assert not torch.equal(evaluated[600][0], evaluated[600][1])
     progress_base, progress_sr = without_sps(logs(base, "progress.csv")), without_sps(logs(sr, "progress.csv"))
     upto = sum(int(r["global_step"]) <= 400 for r in progress_base)
     assert upto and progress_sr[:upto] == progress_base[:upto]
