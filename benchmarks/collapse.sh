@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 3, Fig. 4b) on 2 CPU cores, in
-# about 45 minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, on
+# about 20 minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, on
 #   - Pendulum-v1 with rde_sac.py (SAC),
 #   - CartPole-v1 and MiniGrid-Empty-5x5-v0 with rde_dqn.py (DQN),
 # with resets frequent enough that SR+X is reset 3 times and RDE+X 6 or 7 times per run (T_reset is

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The safe part of the mini-reproduction (Sec. 5, Fig. 6): WCSAC, SR+WCSAC and RDE+WCSAC on Safety Gym's
 # PointGoal1 (Safety-Gymnasium's SafetyPointGoal1-v0, on the safety stack: bash setup_safety.sh), 3 seeds, at
-# RR 1, with resets far more frequent than Table 9's and smaller networks, so that it fits in about 40 minutes on
-# 2 CPU cores. Then report.py (on the main stack, which has matplotlib) writes docs/safe/: test return, test
-# cost with the cost limit and cumulative training cost with the limit's allowance, resets marked (Fig. 6's rows).
+# RR 1, with resets far more frequent than Table 9's and smaller networks, so that it fits in about 55 minutes
+# on 2 CPU cores (3264 s on 2026-12-14). Then report.py (on the main stack, which has matplotlib) writes docs/safe/:
+# test return, test cost with the cost limit and cumulative training cost with the limit's allowance, resets
+# marked (Fig. 6's rows).
 #
 #   bash benchmarks/safe.sh                              # runs under runs/safe-mini, report into docs/safe
 #   SEEDS="1" bash benchmarks/safe.sh                    # one seed: a quick look
