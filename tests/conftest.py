@@ -33,3 +33,38 @@ def run_cli(script, *args, cwd=None):
 @pytest.fixture
 def tmp_run(tmp_path):
     return str(tmp_path / "run")
+
+
+def linear_stack(layers, k, twin=None):
+    """Member k's (and twin's) layers of a batched MLP (rde_sac.py, rde_wcsac.py) as a separate nn.Linear stack
+    with ReLUs, loaded with that member's weights."""
+    modules = []
+    for layer in layers:
+        w, b = (layer.weight[k], layer.bias[k]) if twin is None else (layer.weight[k, twin], layer.bias[k, twin])
+        linear = torch.nn.Linear(w.shape[0], w.shape[1])
+        with torch.no_grad():
+            linear.weight.copy_(w.T)
+            linear.bias.copy_(b.squeeze(0))
+        modules += [linear, torch.nn.ReLU()]
+    return torch.nn.Sequential(*modules[:-1])
+
+
+def stop_at_the_second_checkpoint(R, flags, tmp_path, monkeypatch):
+    """An uninterrupted run of script module R, and the same run stopped (Ctrl-C) as it is about to write its
+    second checkpoint, so that its folder holds the first: returns both folders and the steps of the two
+    checkpoints. The rows written after the first checkpoint are in the stopped run's logs, for --resume to cut."""
+    whole, stopped = str(tmp_path / "whole"), str(tmp_path / "stopped")
+    R.main(flags + ["--log-dir", whole])
+    save, steps = R.save_checkpoint, []
+
+    def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
+        steps.append(loop["global_step"])
+        if len(steps) == 2:
+            raise KeyboardInterrupt
+        save(path, ens, optimizers, rb, loop, with_buffer)
+
+    monkeypatch.setattr(R, "save_checkpoint", stopped_at_the_second)
+    with pytest.raises(SystemExit):
+        R.main(flags + ["--log-dir", stopped])
+    monkeypatch.undo()
+    return whole, stopped, steps

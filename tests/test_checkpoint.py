@@ -12,7 +12,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, load, read_csv, run_cli
+from conftest import ROOT, load, read_csv, run_cli, stop_at_the_second_checkpoint
 
 # Per script: tiny flags whose episodes end every few hundred steps, with resets and evaluations
 # on both sides of the checkpoints (every 400 steps, written at the next episode end).
@@ -88,19 +88,7 @@ def test_a_checkpoint_at_a_reset_step_holds_the_agent_before_the_reset_and_resum
     script, _ = reference
     R = load(script)
     flags = TINY[script] + ["--total-timesteps", "900", "--reset-interval", "2"]
-    whole, stopped = str(tmp_path / "whole"), str(tmp_path / "stopped")
-    R.main(flags + ["--log-dir", whole])
-    save, steps = R.save_checkpoint, []
-
-    def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
-        steps.append(loop["global_step"])
-        if len(steps) == 2:
-            raise KeyboardInterrupt
-        save(path, ens, optimizers, rb, loop, with_buffer)
-    monkeypatch.setattr(R, "save_checkpoint", stopped_at_the_second)
-    with pytest.raises(SystemExit):
-        R.main(flags + ["--log-dir", stopped])
-    monkeypatch.undo()
+    whole, stopped, steps = stop_at_the_second_checkpoint(R, flags, tmp_path, monkeypatch)
     state = torch.load(os.path.join(stopped, "checkpoint.pt"), weights_only=False)
     assert state["loop"]["global_step"] == steps[0] and state["loop"]["num_resets"] == steps[0] - 1
     R.main(["--resume", stopped, "--no-progress-bar"])

@@ -204,3 +204,8 @@ def test_the_shared_pieces_are_the_same_in_every_script(name):
     import inspect
     sources = {script: inspect.getsource(getattr(load(script), name)) for script in SCRIPTS}
     assert len(set(sources.values())) == 1, f"{name} differs between {', '.join(SCRIPTS)}"
+
+
+def test_the_files_a_run_owns_are_the_same_in_every_script():
+    """claim_run_dir (the same in every script) refuses a folder holding any of RUN_FILES: one list for all."""
+    assert len({tuple(load(script).RUN_FILES) for script in SCRIPTS}) == 1

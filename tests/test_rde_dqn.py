@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn as nn
 
-from conftest import load, read_csv, run_cli
+from conftest import load, read_csv, run_cli, stop_at_the_second_checkpoint
 
 R = load("rde_dqn")
 OBS, ACT = 3, 4
@@ -573,22 +573,8 @@ def test_runs_with_the_same_seed_write_the_same_logs(tmp_path):
 
 # ----------------------------------------------------------------------------- checkpoints on MiniGrid and Atari
 def stop_at_the_second_checkpoint_and_resume(flags, tmp_path, monkeypatch):
-    """An uninterrupted run, and the same run stopped (Ctrl-C) as it is about to write its second checkpoint,
-    then resumed from its first: returns both folders and the steps of the two checkpoints."""
-    whole, stopped = str(tmp_path / "whole"), str(tmp_path / "stopped")
-    R.main(flags + ["--log-dir", whole])
-    save, steps = R.save_checkpoint, []
-
-    def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
-        steps.append(loop["global_step"])
-        if len(steps) == 2:
-            raise KeyboardInterrupt  # the rows after the first checkpoint are in the logs and must be cut
-        save(path, ens, optimizers, rb, loop, with_buffer)
-
-    monkeypatch.setattr(R, "save_checkpoint", stopped_at_the_second)
-    with pytest.raises(SystemExit):
-        R.main(flags + ["--log-dir", stopped])
-    monkeypatch.undo()
+    """stop_at_the_second_checkpoint, then the stopped run resumed from its first checkpoint."""
+    whole, stopped, steps = stop_at_the_second_checkpoint(R, flags, tmp_path, monkeypatch)
     R.main(["--resume", stopped, "--no-progress-bar"])
     return whole, stopped, steps
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import load, read_csv, run_cli
+from conftest import linear_stack, load, read_csv, run_cli
 
 R = load("rde_sac")
 OBS, ACT = 3, 2
@@ -142,19 +142,6 @@ def test_tanh_gaussian_log_prob_matches_torch_distributions():
         [torch.distributions.TanhTransform(), torch.distributions.AffineTransform(0.0, 2.0)])
     assert torch.allclose(action, 2.0 * torch.tanh(x), atol=1e-6)
     assert torch.allclose(log_prob, dist.log_prob(action.clamp(-2 + 1e-4, 2 - 1e-4)).sum(-1), atol=2e-2)
-
-
-def linear_stack(layers, k, twin=None):
-    """Member k's (and twin's) layers as a separate nn.Linear stack with ReLUs, loaded with that member's weights."""
-    modules = []
-    for layer in layers:
-        w, b = (layer.weight[k], layer.bias[k]) if twin is None else (layer.weight[k, twin], layer.bias[k, twin])
-        linear = torch.nn.Linear(w.shape[0], w.shape[1])
-        with torch.no_grad():
-            linear.weight.copy_(w.T)
-            linear.bias.copy_(b.squeeze(0))
-        modules += [linear, torch.nn.ReLU()]
-    return torch.nn.Sequential(*modules[:-1])
 
 
 def test_each_batched_member_is_a_separate_linear_stack():

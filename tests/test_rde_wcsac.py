@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import load, read_csv, run_cli
+from conftest import linear_stack, load, read_csv, run_cli
 
 R = load("rde_wcsac")
 OBS, ACT = 3, 2
@@ -263,19 +263,6 @@ def test_lambda_rests_at_zero_under_budget_and_reacts_in_bounded_steps_once_over
     assert short[0] == long_[0] == 0.0
     assert short[1] <= 200 and long_[1] <= 200, (short, long_)
     assert abs(long_[1] - short[1]) <= 20, (short, long_)
-
-
-def linear_stack(layers, k, twin=None):
-    """Member k's (and twin's) layers as a separate nn.Linear stack with ReLUs, loaded with that member's weights."""
-    modules = []
-    for layer in layers:
-        w, b = (layer.weight[k], layer.bias[k]) if twin is None else (layer.weight[k, twin], layer.bias[k, twin])
-        linear = torch.nn.Linear(w.shape[0], w.shape[1])
-        with torch.no_grad():
-            linear.weight.copy_(w.T)
-            linear.bias.copy_(b.squeeze(0))
-        modules += [linear, torch.nn.ReLU()]
-    return torch.nn.Sequential(*modules[:-1])
 
 
 def test_each_batched_member_is_a_separate_linear_stack():
