@@ -4,6 +4,7 @@ import csv
 import datetime
 import os
 import platform
+import statistics
 import tempfile
 
 import torch
@@ -39,3 +40,14 @@ def rounds_table(measure, names, rounds):
         for name in names:
             out[name].append(measure(name))
     return out
+
+
+def print_against_plain(sps, ours):
+    """The table of `ours` against the plain-torch loop ("plain") from rounds_table's {name: [sps]}: steps per
+    second of each round, their ratio, and the medians."""
+    print(f"{'round':>5} {'plain SPS':>10} {ours + ' SPS':>12} {ours + '/plain':>14}")
+    for i, (a, b) in enumerate(zip(sps["plain"], sps[ours]), start=1):
+        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
+    ratios = [b / a for a, b in zip(sps["plain"], sps[ours])]
+    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps[ours]):>12.1f} "
+          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)

@@ -20,7 +20,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
-from common import machine_line, rounds_table, script_sps  # noqa: E402
+from common import machine_line, print_against_plain, rounds_table, script_sps  # noqa: E402
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -45,12 +45,7 @@ def main(argv=None):
         return script_sps(rde_sac, PENDULUM + ["--total-timesteps", str(1000 + args.steps)], 1000)
     sps = rounds_table(pendulum, ["plain", "rde_sac"], args.rounds)
     print(f"\n## N = 1 against a plain-torch SAC loop: Pendulum-v1, 2 x 256, batch 256, RR 1, {args.steps} steps")
-    print(f"{'round':>5} {'plain SPS':>10} {'rde_sac SPS':>12} {'rde_sac/plain':>14}")
-    for i, (a, b) in enumerate(zip(sps["plain"], sps["rde_sac"]), start=1):
-        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
-    ratios = [b / a for a, b in zip(sps["plain"], sps["rde_sac"])]
-    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps['rde_sac']):>12.1f} "
-          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+    print_against_plain(sps, "rde_sac")
     print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
     print(f"{'script and task':<34} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
     for name, (module, flags) in COST.items():

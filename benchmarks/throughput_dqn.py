@@ -18,7 +18,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
-from common import machine_line, rounds_table, script_sps  # noqa: E402
+from common import machine_line, print_against_plain, rounds_table, script_sps  # noqa: E402
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -69,12 +69,7 @@ def main(argv=None):
         return script_sps(R, CARTPOLE + ["--total-timesteps", str(1000 + args.steps)], 1000)
     sps = rounds_table(cartpole, ["plain", "rde_dqn"], args.rounds)
     print(f"\n## N = 1 against a plain-torch DQN loop: CartPole-v1, 4 x 64 MLP, batch 128, RR 1, {args.steps} steps")
-    print(f"{'round':>5} {'plain SPS':>10} {'rde_dqn SPS':>12} {'rde_dqn/plain':>14}")
-    for i, (a, b) in enumerate(zip(sps["plain"], sps["rde_dqn"]), start=1):
-        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
-    ratios = [b / a for a, b in zip(sps["plain"], sps["rde_dqn"])]
-    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps['rde_dqn']):>12.1f} "
-          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+    print_against_plain(sps, "rde_dqn")
     print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
     print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
     for task, flags in COST.items():
