@@ -1,13 +1,16 @@
-"""What the throughput benchmarks share: a script's own steps per second, read from the run it writes, and the
-line that says on which machine and day a table was measured."""
+"""What the throughput benchmarks share: a script's own steps per second, read from the run it writes; the least
+that one more member can cost on this machine (its matrix products' FLOPs at the fastest rate the machine
+multiplies matrices); and the line that says on which machine and day a table was measured."""
 import csv
 import datetime
 import os
 import platform
 import statistics
 import tempfile
+import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 
 def script_sps(module, argv, learning_starts):
@@ -51,3 +54,52 @@ def print_against_plain(sps, ours):
     ratios = [b / a for a, b in zip(sps["plain"], sps[ours])]
     print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps[ours]):>12.1f} "
           f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+
+
+def flops_per_step(module, argv, steps=20):
+    """FLOPs of the matrix products (and convolutions) of one environment step after learning starts, counted by
+    torch's FlopCounterMode over the script's own main(): two runs that differ by `steps` learning steps, so that
+    set-up, random steps and the final evaluation cancel. `argv` must end learning-starts' wait early enough."""
+    def total(n):
+        with FlopCounterMode(display=False) as counter:
+            module.main([*argv, "--total-timesteps", str(n), "--no-progress-bar", "--eval-episodes", "1",
+                         "--log-dir", os.path.join(tempfile.mkdtemp(prefix="flops_"), "run")])
+        return counter.get_total_flops()
+    learning_starts = int(argv[len(argv) - 1 - argv[::-1].index("--learning-starts") + 1])  # the last one counts
+    return (total(learning_starts + 2 * steps) - total(learning_starts + steps)) / steps
+
+
+def matmul_rate(hidden, batch, tries=30):
+    """The fastest this machine multiplies matrices of a 256-unit layer's sizes, in FLOP/s: [rows, hidden] by
+    [hidden, hidden] with rows `batch` and 2 * `batch`, as one product (mm) or 1, 2 and 4 at once (bmm), the best
+    of `tries` timings each. A member's products are of these sizes or smaller and thinner (the first and last
+    layers, the transposed products of backward), which run no faster, so their FLOPs over this rate is the
+    least time they take."""
+    best = 0.0
+    for rows in (batch, 2 * batch):
+        for stack in (None, 1, 2, 4):
+            shape = () if stack is None else (stack,)
+            x, w = torch.randn(*shape, rows, hidden), torch.randn(*shape, hidden, hidden)
+            flops = 2 * rows * hidden * hidden * (stack or 1)
+            for _ in range(5):
+                x @ w
+            for _ in range(tries):
+                start = time.perf_counter()
+                x @ w
+                best = max(best, flops / (time.perf_counter() - start))
+    return best
+
+
+def print_cost_rows(name, sps, member_flops=None, rate=None):
+    """The rows of one task in an N = 2 against N = 1 table, from rounds_table's {1: [sps], 2: [sps]}: steps per
+    second of each round and their medians, the time ratio N2/N1, and (given one member's matrix-product FLOPs per
+    step and the machine's fastest `rate`) its floor 1 + (member_flops / rate) / (an N = 1 step's time): the N2/N1
+    of a second member that cost its matrix products at that rate and nothing else."""
+    floors = [1 + member_flops / rate * a if member_flops else None for a in sps[1]]
+    def cell(x):
+        return f"{x:>6.2f}" if x is not None else f"{'-':>6}"
+    for i, (a, b, floor) in enumerate(zip(sps[1], sps[2], floors), start=1):
+        print(f"{name:<44} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)}", flush=True)
+    median_floor = statistics.median(floors) if member_flops else None
+    print(f"{name:<44} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
+          f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f} {cell(median_floor)}", flush=True)

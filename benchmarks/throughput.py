@@ -1,10 +1,11 @@
 """rde_sac.py's and rde_wcsac.py's speed, measured side by side in one run: rde_sac.py at N = 1 against a
 plain-torch SAC loop of the same networks, batch and schedule (benchmarks/plain_loops.py), and the cost of
-N = 2 over N = 1 at 256 units for both scripts. Steps per second are the script's own (its progress.csv,
+N = 2 over N = 1 at 256 units for both scripts, with its floor on this machine (one member's
+matrix-product FLOPs at the fastest rate it multiplies matrices; benchmarks/common.py). Steps per second are the script's own (its progress.csv,
 evaluation left out), after learning starts; settings alternate round by round. Last, one gradient step of
 Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes): what paper scale costs here.
 
-    python benchmarks/throughput.py                  # about 8 minutes on 2 CPU cores
+    python benchmarks/throughput.py                  # about 10 minutes on 2 CPU cores
     python benchmarks/throughput.py --rounds 1
 """
 import argparse
@@ -20,7 +21,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
-from common import machine_line, print_against_plain, rounds_table, script_sps  # noqa: E402
+from common import (flops_per_step, machine_line, matmul_rate, print_against_plain, print_cost_rows,  # noqa: E402
+                    rounds_table, script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -47,18 +49,22 @@ def main(argv=None):
     print(f"\n## N = 1 against a plain-torch SAC loop: Pendulum-v1, 2 x 256, batch 256, RR 1, {args.steps} steps")
     print_against_plain(sps, "rde_sac")
     print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
-    print(f"{'script and task':<34} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
+    rate = matmul_rate(256, 256)
+    print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
+    print(f"{'script and task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
     for name, (module, flags) in COST.items():
+        flags = flags + ["--reset-interval", "0", "--learning-starts", "1000", "--eval-interval", "10000000"]
+        member_flops = (flops_per_step(module, flags + ["--num-members", "2", "--learning-starts", "300"])
+                        - flops_per_step(module, flags + ["--num-members", "1", "--learning-starts", "300"]))
+
         def run(n, module=module, flags=flags):
-            return script_sps(module, flags + ["--num-members", str(n), "--reset-interval", "0", "--learning-starts",
-                                               "1000", "--total-timesteps", str(1000 + args.steps),
-                                               "--eval-interval", "10000000"], 1000)
-        sps = rounds_table(run, [1, 2], args.rounds)
-        for i, (a, b) in enumerate(zip(sps[1], sps[2]), start=1):
-            print(f"{name:<34} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f}", flush=True)
-        print(f"{name:<34} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
-              f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f}", flush=True)
-    print("# N2/N1: time per env step of N = 2 over N = 1")
+            return script_sps(module, flags + ["--num-members", str(n), "--total-timesteps", str(1000 + args.steps)],
+                              1000)
+        print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP)", rounds_table(run, [1, 2], args.rounds),
+                        member_flops, rate)
+    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step\n"
+          "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
+          "# second member that cost its matrix products at that rate and nothing else")
     seconds = paper_scale_step()
     print(f"\n## Table 4's RDE+SAC (N = 2, 2 x 1024 units, batch 1024, humanoid-run: obs 67, action 21)\n"
           f"{seconds:.2f} s per gradient step: RR 4's 4e6 gradient steps take {4e6 * seconds / 86400:.0f} days")

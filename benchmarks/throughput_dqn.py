@@ -1,6 +1,6 @@
 """rde_dqn.py's speed, measured side by side in one run: N = 1 against a plain-torch DQN loop of the same network,
 batch and schedule (benchmarks/plain_loops.py), and the cost of N = 2 over N = 1 on MiniGrid's 256-unit MLP and
-Atari's Nature CNN; then the replay buffer's resident memory for 1e5 Atari transitions. Steps per second are the
+Atari's Nature CNN (the MLP's with its floor, as in throughput.py); then the replay buffer's resident memory for 1e5 Atari transitions. Steps per second are the
 script's own (its progress.csv, evaluation left out), after learning starts; settings alternate round by round.
 
     python benchmarks/throughput_dqn.py              # about 8 minutes on 2 CPU cores
@@ -8,7 +8,6 @@ script's own (its progress.csv, evaluation left out), after learning starts; set
 """
 import argparse
 import os
-import statistics
 import sys
 import time
 
@@ -18,7 +17,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
-from common import machine_line, print_against_plain, rounds_table, script_sps  # noqa: E402
+from common import (flops_per_step, machine_line, matmul_rate, print_against_plain, print_cost_rows,  # noqa: E402
+                    rounds_table, script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -71,20 +71,24 @@ def main(argv=None):
     print(f"\n## N = 1 against a plain-torch DQN loop: CartPole-v1, 4 x 64 MLP, batch 128, RR 1, {args.steps} steps")
     print_against_plain(sps, "rde_dqn")
     print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
-    print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6}")
+    rate = matmul_rate(256, 256)
+    print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
+    print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
     for task, flags in COST.items():
         learning_starts = int(flags[flags.index("--learning-starts") + 1])
         total = learning_starts + (args.cost_steps if "MiniGrid" in task else args.cost_steps // 2)
+        member_flops = None
+        if "MiniGrid" in task:  # the floor is the MLP's: a convolution's rate is not a matrix product's
+            member_flops = (flops_per_step(R, flags + ["--num-members", "2", "--learning-starts", "300"])
+                            - flops_per_step(R, flags + ["--num-members", "1", "--learning-starts", "300"]))
+            task = task.replace("batch 256", f"{member_flops / 1e9:.2f} GFLOP")
 
         def run(n, flags=flags, total=total, learning_starts=learning_starts):
             return script_sps(R, flags + ["--num-members", str(n), "--total-timesteps", str(total)], learning_starts)
-        sps = rounds_table(run, [1, 2], args.rounds)
-        costs = [a / b for a, b in zip(sps[1], sps[2])]
-        for i, (a, b) in enumerate(zip(sps[1], sps[2]), start=1):
-            print(f"{task:<44} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f}", flush=True)
-        print(f"{task:<44} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
-              f"{statistics.median(costs):>6.2f}", flush=True)
-    print("# N2/N1: time per env step of N = 2 over N = 1")
+        print_cost_rows(task, rounds_table(run, [1, 2], args.rounds), member_flops, rate)
+    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step (batch 256,\n"
+          "# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
+          "# second member that cost its matrix products at that rate and nothing else")
     if args.memory:
         grown, held, twice, add_us = buffer_memory(100_000, device)
         print(f"# Atari replay buffer, 1e5 transitions: resident memory grew {grown:.0f} MiB (tensors {held:.0f} MiB; "
