@@ -70,7 +70,7 @@ def flops_per_step(module, argv, steps=20):
 
 
 def matmul_rate(hidden, batch, tries=30):
-    """The fastest this machine multiplies matrices of a 256-unit layer's sizes, in FLOP/s: [rows, hidden] by
+    """The fastest this machine multiplies matrices of a hidden layer's sizes, in FLOP/s: [rows, hidden] by
     [hidden, hidden] with rows `batch` and 2 * `batch`, as one product (mm) or 1, 2 and 4 at once (bmm), the best
     of `tries` timings each. A member's products are of these sizes or smaller and thinner (the first and last
     layers, the transposed products of backward), which run no faster, so their FLOPs over this rate is the
@@ -96,6 +96,7 @@ def print_cost_rows(name, sps, member_flops=None, rate=None):
     step and the machine's fastest `rate`) its floor 1 + (member_flops / rate) / (an N = 1 step's time): the N2/N1
     of a second member that cost its matrix products at that rate and nothing else."""
     floors = [1 + member_flops / rate * a if member_flops else None for a in sps[1]]
+
     def cell(x):
         return f"{x:>6.2f}" if x is not None else f"{'-':>6}"
     for i, (a, b, floor) in enumerate(zip(sps[1], sps[2], floors), start=1):

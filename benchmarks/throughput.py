@@ -1,9 +1,10 @@
 """rde_sac.py's and rde_wcsac.py's speed, measured side by side in one run: rde_sac.py at N = 1 against a
 plain-torch SAC loop of the same networks, batch and schedule (benchmarks/plain_loops.py), and the cost of
-N = 2 over N = 1 at 256 units for both scripts, with its floor on this machine (one member's
-matrix-product FLOPs at the fastest rate it multiplies matrices; benchmarks/common.py). Steps per second are the script's own (its progress.csv,
-evaluation left out), after learning starts; settings alternate round by round. Last, one gradient step of
-Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes): what paper scale costs here.
+N = 2 over N = 1 at 256 units for both scripts, beside its floor on this machine (one member's matrix-product
+FLOPs at the fastest rate it multiplies matrices; benchmarks/common.py). Steps per second are the script's own
+(its progress.csv, evaluation left out), after learning starts; settings alternate round by round. Last, one
+gradient step of Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes): what paper scale
+costs here.
 
     python benchmarks/throughput.py                  # about 10 minutes on 2 CPU cores
     python benchmarks/throughput.py --rounds 1

@@ -1,7 +1,8 @@
 """rde_dqn.py's speed, measured side by side in one run: N = 1 against a plain-torch DQN loop of the same network,
-batch and schedule (benchmarks/plain_loops.py), and the cost of N = 2 over N = 1 on MiniGrid's 256-unit MLP and
-Atari's Nature CNN (the MLP's with its floor, as in throughput.py); then the replay buffer's resident memory for 1e5 Atari transitions. Steps per second are the
-script's own (its progress.csv, evaluation left out), after learning starts; settings alternate round by round.
+batch and schedule (benchmarks/plain_loops.py), and the cost of N = 2 over N = 1 on MiniGrid's 256-unit MLP (beside
+its floor, as in throughput.py) and Atari's Nature CNN; then the replay buffer's resident memory for 1e5 Atari
+transitions. Steps per second are the script's own (its progress.csv, evaluation left out), after learning starts;
+settings alternate round by round.
 
     python benchmarks/throughput_dqn.py              # about 8 minutes on 2 CPU cores
     python benchmarks/throughput_dqn.py --rounds 1 --no-memory
@@ -86,9 +87,9 @@ def main(argv=None):
         def run(n, flags=flags, total=total, learning_starts=learning_starts):
             return script_sps(R, flags + ["--num-members", str(n), "--total-timesteps", str(total)], learning_starts)
         print_cost_rows(task, rounds_table(run, [1, 2], args.rounds), member_flops, rate)
-    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step (batch 256,\n"
-          "# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
-          "# second member that cost its matrix products at that rate and nothing else")
+    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step "
+          "(batch 256,\n# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, "
+          "the N2/N1 of a\n# second member that cost its matrix products at that rate and nothing else")
     if args.memory:
         grown, held, twice, add_us = buffer_memory(100_000, device)
         print(f"# Atari replay buffer, 1e5 transitions: resident memory grew {grown:.0f} MiB (tensors {held:.0f} MiB; "
