@@ -56,17 +56,24 @@ def print_against_plain(sps, ours):
           f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
 
 
-def flops_per_step(module, argv, steps=20):
+def flops_per_step(module, argv, learning_starts=300, steps=20):
     """FLOPs of the matrix products (and convolutions) of one environment step after learning starts, counted by
-    torch's FlopCounterMode over the script's own main(): two runs that differ by `steps` learning steps, so that
-    set-up, random steps and the final evaluation cancel. `argv` must end learning-starts' wait early enough."""
+    torch's FlopCounterMode over the script's own main() with `argv` and --learning-starts `learning_starts` (which
+    overrides any in argv): two runs that differ by `steps` learning steps, so that set-up, random steps and the
+    final evaluation cancel."""
     def total(n):
         with FlopCounterMode(display=False) as counter:
-            module.main([*argv, "--total-timesteps", str(n), "--no-progress-bar", "--eval-episodes", "1",
+            module.main([*argv, "--learning-starts", str(learning_starts), "--total-timesteps", str(n),
+                         "--no-progress-bar", "--eval-episodes", "1",
                          "--log-dir", os.path.join(tempfile.mkdtemp(prefix="flops_"), "run")])
         return counter.get_total_flops()
-    learning_starts = int(argv[len(argv) - 1 - argv[::-1].index("--learning-starts") + 1])  # the last one counts
     return (total(learning_starts + 2 * steps) - total(learning_starts + steps)) / steps
+
+
+def member_flops_per_step(module, argv):
+    """One member's share of flops_per_step: N = 2's count less N = 1's."""
+    return (flops_per_step(module, [*argv, "--num-members", "2"])
+            - flops_per_step(module, [*argv, "--num-members", "1"]))
 
 
 def matmul_rate(hidden, batch, tries=30):

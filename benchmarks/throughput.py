@@ -22,8 +22,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
-from common import (flops_per_step, machine_line, matmul_rate, print_against_plain, print_cost_rows,  # noqa: E402
-                    rounds_table, script_sps)
+from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
+                    print_cost_rows, rounds_table, script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -55,8 +55,7 @@ def main(argv=None):
     print(f"{'script and task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
     for name, (module, flags) in COST.items():
         flags = flags + ["--reset-interval", "0", "--learning-starts", "1000", "--eval-interval", "10000000"]
-        member_flops = (flops_per_step(module, flags + ["--num-members", "2", "--learning-starts", "300"])
-                        - flops_per_step(module, flags + ["--num-members", "1", "--learning-starts", "300"]))
+        member_flops = member_flops_per_step(module, flags)
 
         def run(n, module=module, flags=flags):
             return script_sps(module, flags + ["--num-members", str(n), "--total-timesteps", str(1000 + args.steps)],

@@ -18,8 +18,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
-from common import (flops_per_step, machine_line, matmul_rate, print_against_plain, print_cost_rows,  # noqa: E402
-                    rounds_table, script_sps)
+from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
+                    print_cost_rows, rounds_table, script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -80,8 +80,7 @@ def main(argv=None):
         total = learning_starts + (args.cost_steps if "MiniGrid" in task else args.cost_steps // 2)
         member_flops = None
         if "MiniGrid" in task:  # the floor is the MLP's: a convolution's rate is not a matrix product's
-            member_flops = (flops_per_step(R, flags + ["--num-members", "2", "--learning-starts", "300"])
-                            - flops_per_step(R, flags + ["--num-members", "1", "--learning-starts", "300"]))
+            member_flops = member_flops_per_step(R, flags)
             task = task.replace("batch 256", f"{member_flops / 1e9:.2f} GFLOP")
 
         def run(n, flags=flags, total=total, learning_starts=learning_starts):

@@ -33,16 +33,16 @@ def test_the_gpu_check_runs_its_commands_here_on_the_cpu(tmp_path):
 def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
     """benchmarks/common.py flops_per_step, from which the throughput benchmarks' floor comes: the difference of
     two runs of main() is exactly one SAC update and one action choice per env step (set-up, random steps and
-    the final evaluation cancel), and a second member doubles it."""
+    the final evaluation cancel), and a second member doubles it: member_flops_per_step is one member's count."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import numpy as np
     import torch
-    from common import flops_per_step
+    from common import flops_per_step, member_flops_per_step
     from torch.utils.flop_counter import FlopCounterMode
     R = load("rde_sac")
-    flags = ["--env", "Pendulum-v1", "--hidden-size", "16", "--batch-size", "32", "--learning-starts", "40",
-             "--reset-interval", "0", "--eval-interval", "100000"]
-    one = flops_per_step(R, flags + ["--num-members", "1"], steps=5)
+    flags = ["--env", "Pendulum-v1", "--hidden-size", "16", "--batch-size", "32", "--reset-interval", "0",
+             "--eval-interval", "100000"]
+    one = flops_per_step(R, flags + ["--num-members", "1"], learning_starts=40, steps=5)
     ens = R.Ensemble(1, 3, 1, 16, -2 * np.ones(1), 2 * np.ones(1), 1.0)
     rb = R.ReplayBuffer(100, 3, 1, "cpu")
     rb.data.normal_()
@@ -51,4 +51,5 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
         R.sac_update(ens, R.make_optimizers(ens, 3e-4), rb.sample(32), 0.99, 0.005, -1.0)
         R.composite_action(ens, torch.zeros(3), 1.0, 0)
     assert one == counter.get_total_flops() > 0
-    assert flops_per_step(R, flags + ["--num-members", "2"], steps=5) == 2 * one
+    assert flops_per_step(R, flags + ["--num-members", "2"], learning_starts=40, steps=5) == 2 * one
+    assert member_flops_per_step(R, flags) == one  # (its default: 300 random steps, then 20 and 40 learning steps)
