@@ -109,12 +109,13 @@ def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(r
 
 
 def test_a_run_from_before_a_flag_existed_resumes_with_that_flags_default(reference, tmp_path):
-    """config.json of an older run lacks the flags added since; --resume gives them their defaults."""
+    """config.json of an older run lacks the flags added since; --resume gives them their defaults. Every script
+    reads --tensorboard on resume, so a default left out fails in each of them."""
     script, ref_dir = reference
     run_dir = str(tmp_path / "older")
     shutil.copytree(ref_dir, run_dir)
     config = json.load(open(os.path.join(run_dir, "config.json")))
-    for newer in ["overwrite", "reward_scale", "entropy_constraint"]:
+    for newer in ["overwrite", "tensorboard", "reward_scale", "entropy_constraint"]:
         config.pop(newer, None)
     json.dump(config, open(os.path.join(run_dir, "config.json"), "w"))
     load(script).main(["--resume", run_dir, "--no-progress-bar"])
