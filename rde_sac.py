@@ -12,6 +12,7 @@ of the member reset longest ago (Sec. 3.2, Eq. 2). Algorithm 1 is the training l
 import argparse
 import csv
 import difflib
+import fcntl
 import json
 import logging
 import math
@@ -20,6 +21,7 @@ import random
 import sys
 import time
 from fractions import Fraction
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -29,196 +31,56 @@ import torch.nn.functional as F
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def usage_error(message):
-    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
-    Parser(prog=os.path.basename(__file__)).error(message)
-
-
-def integer(text):
-    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
-    if not value.is_integer():
-        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
-    return int(value)
-
-
-def ratio(text):
-    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
-    try:
-        return float(Fraction(text))
-    except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
-
-
-def parse_args(argv=None):
+def arguments():
+    """Every flag with its default, Table 4's unless the help says otherwise; parse_args checks them."""
     p = Parser(prog="rde_sac.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    g = p.add_argument_group("experiment")
-    g.add_argument("--env", "--env-id", dest="env", default="humanoid-run",
-                   help="DMC task as the paper names it (domain-task, Table 5) or a gymnasium id (Pendulum-v1)")
-    g.add_argument("--exp-name", default="rde_sac", help="name used in the default run folder")
-    g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
-    g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
-    g.add_argument("--torch-deterministic", action=argparse.BooleanOptionalAction, default=True,
-                   help="set torch.backends.cudnn.deterministic")
-    g.add_argument("--total-timesteps", type=integer, default=1_000_000, help="environment steps (Table 4)")
-    g = p.add_argument_group("SAC (defaults: Table 4)")
-    g.add_argument("--learning-starts", type=integer, default=5000, help="initial steps of uniform random actions")
-    g.add_argument("--batch-size", type=integer, default=1024, help="minibatch size")
-    g.add_argument("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
-    g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
-    g.add_argument("--lr", type=float, default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
-    g.add_argument("--hidden-size", type=integer, default=1024, help="units of each of the 2 hidden layers")
-    g.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
-    g = p.add_argument_group("RDE (defaults: Table 4)")
-    g.add_argument("--num-members", type=integer, default=2, help="ensemble size N (1 = SAC or SR+SAC)")
-    g.add_argument("--replay-ratio", type=ratio, default=1.0,
-                   help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g.add_argument("--reset-interval", type=integer, default=400_000,
-                   help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
-    g.add_argument("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
-    g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-interval", type=integer, default=10_000, help="environment steps between evaluations")
-    g.add_argument("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
-    g.add_argument("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
-    g.add_argument("--overwrite", action="store_true",
-                   help="replace the logs of another run in --log-dir (without it such a folder is refused)")
-    g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False,
-                   help="also write TensorBoard scalars (needs: pip install tensorboard)")
-    g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
-    g.add_argument("--save-model", action=argparse.BooleanOptionalAction, default=False,
-                   help="write the final weights to <log-dir>/model.pt")
-    g = p.add_argument_group("checkpoints")
-    g.add_argument("--checkpoint-interval", type=integer, default=100_000,
-                   help="env steps between checkpoints, each written at the next episode end; 0 = none")
-    g.add_argument("--checkpoint-buffer", choices=["yes", "no"], default="yes",
-                   help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, "
-                        "which changes the algorithm)")
-    g.add_argument("--resume", metavar="RUN_DIR", default=None,
-                   help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and "
-                        "--progress-bar may differ)")
-    args = p.parse_args(argv)
-    if args.resume:
-        try:
-            with open(os.path.join(args.resume, "config.json")) as f:
-                config = json.load(f)
-        except (OSError, ValueError) as e:
-            p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
-        if config.get("script") != "rde_sac":
-            p.error(f"--resume {args.resume}: not a run of rde_sac.py")
-        config.pop("device", None)
-        # flags newer than the run take their defaults
-        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
-                                     "progress_bar": args.progress_bar})
-
-    positive = ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
-                "eval_episodes"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.replay_ratio > 0:
-        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
-        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.alpha_init > 0):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
-    args.env_id = resolve_env_id(args.env, p.error)
-    if args.lr is None:
-        args.lr = 1e-4 if args.env_id == "dm_control/humanoid-run-v0" else 3e-4  # Table 4, on the resolved task
-    if not args.lr > 0:
-        p.error(f"--lr must be > 0, got {args.lr}")
-    args.script = "rde_sac"
-    args.method = method_name("SAC", args.num_members, args.reset_interval)
-    if args.tensorboard:
-        try:
-            import torch.utils.tensorboard  # noqa: F401
-        except ImportError:
-            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
-    return args
-
-
-def method_name(base, num_members, reset_interval):
-    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
-    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
-    if num_members == 1:
-        return f"SR+{base}" if reset_interval > 0 else base
-    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
-
-
-# ---------------------------------------------------------------------------------------------
-# Environments: DMC tasks by the paper's names (Table 5) through shimmy, or any gymnasium id.
-# ---------------------------------------------------------------------------------------------
-def dmc_task_names():
-    """'domain-task' names of every DMC suite task, e.g. 'finger-turn_hard'."""
-    import gymnasium as gym
-    import shimmy  # noqa: F401  (registers dm_control/<domain>-<task>-v0)
-    return sorted(i[len("dm_control/"):-len("-v0")] for i in gym.registry
-                  if i.startswith("dm_control/") and i != "dm_control/compatibility-env-v0")
-
-
-def resolve_env_id(name, error):
-    import gymnasium as gym
-    try:
-        dmc = dmc_task_names()
-    except ImportError:
-        dmc = []
-        if "-" in name and name not in gym.registry:
-            error("DMC tasks need dm-control and shimmy: pip install -r requirements.txt")
-    if name in dmc:
-        return f"dm_control/{name}-v0"
-    if name in gym.registry:
-        try:
-            probe = gym.make(name)
-        except Exception as e:  # e.g. an optional dependency of that environment is missing
-            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-        space = probe.action_space
-        probe.close()
-        if not isinstance(space, gym.spaces.Box):
-            error(f"{name} has no continuous action space; SAC needs one")
-        return name
-    error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; the DMC tasks of Table 5 "
-          f"(e.g. cheetah-run, finger-turn_hard), any other DMC domain-task, or a gymnasium id with continuous "
-          f"actions, e.g. Pendulum-v1")
-
-
-def did_you_mean(name, candidates):
-    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
-    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
-
-
-def make_env(env_id):
-    import gymnasium as gym
-    if env_id.startswith("dm_control/"):
-        import shimmy  # noqa: F401
-        logging.getLogger("absl").setLevel(logging.ERROR)  # MuJoCo's model-compiler deprecation notices
-    env = gym.make(env_id)
-    return gym.wrappers.FlattenObservation(env)  # DMC observations are dicts
-
-
-def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
-    return int(np.random.SeedSequence(keys).generate_state(1)[0])
+    on_off = argparse.BooleanOptionalAction
+    g = p.add_argument_group("experiment").add_argument
+    g("--env", "--env-id", dest="env", default="humanoid-run",
+      help="DMC task as the paper names it (domain-task, Table 5) or a gymnasium id (Pendulum-v1)")
+    g("--exp-name", default="rde_sac", help="name used in the default run folder")
+    g("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
+    g("--cuda", action=on_off, default=True, help="use CUDA if available")
+    g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
+    g("--total-timesteps", type=integer, default=1_000_000, help="environment steps")
+    g = p.add_argument_group("SAC (defaults: Table 4)").add_argument
+    g("--learning-starts", type=integer, default=5000, help="initial steps of uniform random actions")
+    g("--batch-size", type=integer, default=1024, help="minibatch size")
+    g("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
+    g("--gamma", type=float, default=0.99, help="discount factor")
+    g("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
+    g("--lr", type=float, default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
+    g("--hidden-size", type=integer, default=1024, help="units of each of the 2 hidden layers")
+    g("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
+    g = p.add_argument_group("RDE (defaults: Table 4)").add_argument
+    g("--num-members", type=integer, default=2, help="ensemble size N (1 = SAC or SR+SAC)")
+    g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=integer, default=400_000,
+      help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
+    g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
+    g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
+    g("--eval-interval", type=integer, default=10_000, help="environment steps between evaluations")
+    g("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
+    g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
+    g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
+    g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
+    g("--progress-bar", action=on_off, default=True, help="show a progress bar")
+    g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
+    g("--checkpoint-interval", type=integer, default=100_000,
+      help="env steps between checkpoints, each written at the next episode end; 0 = none")
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes",
+      help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, which changes "
+           "the algorithm)")
+    g("--resume", metavar="RUN_DIR", default=None,
+      help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and --progress-bar "
+           "may differ)")
+    return p
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks, batched over the ensemble: weights [N, (2,) in, out], one matmul per layer for all
 # members. Every member's parameters are drawn by `init_member`, so a reset re-draws one slice.
-# ---------------------------------------------------------------------------------------------
 class EnsembleLinear(nn.Module):
     """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dims."""
 
@@ -304,10 +166,9 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """Adam (as torch.optim.Adam) over parameters whose dim 0 is the member, with a bias-correction step
-    count per member of every parameter, so that `reset_member` can make one member's state (in all or
-    some parameters) a fresh Adam's. One pass of torch._foreach_* ops updates all parameters; the bias
-    corrections of all parameters and members are computed together, once per step."""
+    """torch.optim.Adam over parameters whose dim 0 is the member, with a bias-correction step count per member of
+    every parameter, so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's.
+    One pass of torch._foreach_* ops updates all parameters and members."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -317,23 +178,21 @@ class EnsembleAdam(torch.optim.Optimizer):
         for group in self.param_groups:
             (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
             params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
             for p in params:
                 if not self.state[p]:
                     self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
                                          exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
-            states = [self.state[p] for p in params]
-            grads, steps = [p.grad for p in params], [s["step"] for s in states]
+            if not params:
+                continue
+            states, per_member = [self.state[p] for p in params], [(-1,) + (1,) * (p.dim() - 1) for p in params]
             exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            torch._foreach_add_(steps, 1)
-            step = torch.stack(steps)  # [params, N], float64: exact counts, as torch's Python floats
+            torch._foreach_add_([s["step"] for s in states], 1)
+            step = torch.stack([s["step"] for s in states])  # [params, N], float64: exact counts, as torch's
             step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
             bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
-            per_member = [(-1,) + (1,) * (p.dim() - 1) for p in params]
-            torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
+            torch._foreach_lerp_(exp_avg, [p.grad for p in params], 1 - beta1)
             torch._foreach_mul_(exp_avg_sq, beta2)
-            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
+            torch._foreach_addcmul_(exp_avg_sq, [p.grad for p in params], [p.grad for p in params], value=1 - beta2)
             # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
             denom = torch._foreach_sqrt(exp_avg_sq)
             torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
@@ -341,9 +200,7 @@ class EnsembleAdam(torch.optim.Optimizer):
             torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
             torch._foreach_addcdiv_(params, exp_avg, denom)
 
-    # torch wraps an optimizer's step() for its profiler and step hooks, which cost about 0.1 ms a call on a CPU (a
-    # third of a small network's whole step); we use neither, and mark the step as wrapped so that it stays bare.
-    step.hooked = True
+    step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
 
     @torch.no_grad()
     def reset_member(self, k, params=None):
@@ -353,12 +210,10 @@ class EnsembleAdam(torch.optim.Optimizer):
                 value[k] = 0
 
     def load_state_dict(self, state_dict):
-        """torch's, then every state tensor onto its parameter's device: torch leaves 'step' where it was
-        loaded (a checkpoint is loaded on the CPU), and a CUDA run's next step would mix devices."""
+        """torch's, then every state tensor onto its parameter's device (torch leaves 'step' where it was loaded)."""
         super().load_state_dict(state_dict)
         for p, state in self.state.items():
-            for key, value in state.items():
-                state[key] = value.to(p.device)
+            state.update({key: value.to(p.device) for key, value in state.items()})
 
 
 def make_optimizers(ens, lr):
@@ -369,7 +224,6 @@ def make_optimizers(ens, lr):
 # ---------------------------------------------------------------------------------------------
 # Replay buffer: one row per transition (obs, action, reward, next_obs, terminated), kept on the
 # training device, so that sampling a minibatch costs no host-device copy.
-# ---------------------------------------------------------------------------------------------
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, obs_dim, 1]
@@ -379,8 +233,7 @@ class ReplayBuffer:
     def add(self, obs, action, reward, next_obs, terminated):
         row = np.concatenate([obs, action, [reward], next_obs, [float(terminated)]]).astype(np.float32)
         self.data[self.pos] = torch.from_numpy(row)
-        self.pos = (self.pos + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.pos, self.size = (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def sample(self, batch_size):
         idx = torch.randint(0, self.size, (batch_size,), device=self.data.device)
@@ -391,7 +244,6 @@ class ReplayBuffer:
 # ---------------------------------------------------------------------------------------------
 # RDE: the schedule of Alg. 1, the selection of Eq. 2 and the reset of one member (Sec. 3).
 # Pure functions of their arguments; rde_dqn.py and rde_wcsac.py carry the same copies.
-# ---------------------------------------------------------------------------------------------
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|).
 
@@ -462,7 +314,6 @@ def composite_action(ens, obs, beta, num_resets, deterministic=False, generator=
 # ---------------------------------------------------------------------------------------------
 # SAC's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N').
 # Every loss is [N] (one per member); shapes are [N, B] throughout, never [B, B].
-# ---------------------------------------------------------------------------------------------
 def critic_loss(ens, batch, gamma):
     obs, action, reward, next_obs, terminated = batch
     with torch.no_grad():
@@ -486,8 +337,11 @@ def actor_alpha_loss(ens, obs, target_entropy):
     return actor_loss, alpha_loss
 
 
+STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss"]  # sac_update's, per member, in progress.csv
+
+
 def sac_update(ens, optimizers, batch, gamma, tau, target_entropy):
-    """One gradient step of every member. Returns detached per-member stats (no host sync)."""
+    """One gradient step of every member. Returns detached per-member STATS [4, N] (no host sync)."""
     qf_loss, qf_value = critic_loss(ens, batch, gamma)
     optimizers["critic"].zero_grad(set_to_none=True)
     qf_loss.sum().backward()
@@ -506,7 +360,7 @@ def sac_update(ens, optimizers, batch, gamma, tau, target_entropy):
 def evaluate(ens, env, episodes, beta, num_resets, device, seed, global_step):
     """The composite agent with mean actions, proposals sampled from p_select as in training. Its random
     draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
-    evaluates never changes the training run."""
+    evaluates never changes the training run. Returns the evaluation row."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns = []
     for i in range(episodes):
@@ -518,39 +372,182 @@ def evaluate(ens, env, episodes, beta, num_resets, device, seed, global_step):
             obs, reward, terminated, truncated, _ = env.step(action.cpu().numpy())
             ret, done = ret + float(reward), terminated or truncated
         returns.append(ret)
-    return float(np.mean(returns)), float(np.std(returns))
+    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns))}
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging and checkpoints. CSV rows are flushed as written; a checkpoint is written to a temporary
-# file and renamed, so an interrupted run keeps its logs and its last complete checkpoint.
+# Algorithm 1. The edges it calls (arguments, environments, the run folder, logs, checkpoints) follow it.
+def main(argv=None):
+    args = parse_args(argv)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    N, rr = args.num_members, exact_ratio(args.replay_ratio)
+    # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
+    ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
+                   args.alpha_init).to(device)
+    optimizers = make_optimizers(ens, args.lr)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    target_entropy = -float(act_dim)  # SB3's (and the SAC paper's) -dim(A)
+    # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
+    loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
+                           stats_sum=torch.zeros(len(STATS), N, device=device), stats_count=0,
+                           chosen_counts=torch.zeros(N, dtype=torch.long, device=device), checkpointed_at=0,
+                           rows={"progress": 0, "evals": 0, "resets": 0})
+    if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
+        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb,
+                               args.checkpoint_interval, device)
+    log = RunLog(args, device, loop, {
+        "progress": ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", *STATS, "oldest",
+                     *[f"alpha_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
+        "evals": ["global_step", "return_mean", "return_std"], "resets": ["global_step", "grad_step", "member"]},
+        STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, device={device}",
+        "--hidden-size 256 --batch-size 256 --total-timesteps 100000")
+    checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
+    try:
+        reset_due(ens, optimizers, loop, args, log)  # a checkpoint is taken before the resets of its step
+        obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+        while loop.global_step < args.total_timesteps:
+            loop.global_step += 1
+            t = loop.global_step
+            # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_select (Eq. 2).
+            if t <= args.learning_starts:
+                action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+            else:
+                action, chosen = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device),
+                                                  args.beta, loop.num_resets)
+                action = action.cpu().numpy()  # the step's one host sync
+                loop.chosen_counts[chosen] += 1
+            # Alg. 1: execute a_t, store the transition in D.
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs, loop.ep_return, loop.ep_length = next_obs, loop.ep_return + float(reward), loop.ep_length + 1
+            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
+            while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
+                loop.stats_sum += sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
+                                             target_entropy)
+                loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
+            if terminated or truncated:
+                log.episode(loop, {f"alpha_{k}": a for k, a in enumerate(ens.log_alpha.detach().exp().tolist())})
+                loop.episode += 1
+                obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
+            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
+            if t % args.eval_interval == 0 or t == args.total_timesteps:
+                start = time.time()
+                log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.beta, loop.num_resets, device,
+                                              args.seed, t), time.time() - start)
+            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
+            if ((terminated or truncated) and args.checkpoint_interval
+                    and t // args.checkpoint_interval > loop.checkpointed_at // args.checkpoint_interval):
+                loop.checkpointed_at = t
+                save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
+            if t == args.total_timesteps and args.save_model:
+                save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
+            reset_due(ens, optimizers, loop, args, log)
+            log.step(loop)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        log.close()
+    env.close()
+    eval_env.close()
+    return log.run_dir
+
+
+def reset_due(ens, optimizers, loop, args, log):
+    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
+    while loop.num_resets < num_resets_due(loop.global_step, args.reset_interval, ens.num_members, args.replay_ratio):
+        k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
+        reset_member(ens, optimizers, k)
+        loop.num_resets += 1
+        log.reset(loop, k)
+
+
 # ---------------------------------------------------------------------------------------------
-class CSVLog:
-    """A CSV file written row by row. With `keep`, an existing file is cut to its first `keep` rows
-    (those before the checkpoint a run resumes from) and continued."""
+# The edges: arguments, environments, the run folder, logs and checkpoints.
+def parse_args(argv=None):
+    """The command line (or, with --resume, the run's config.json), every value checked: one line, exit 2."""
+    p = arguments()
+    args = p.parse_args(argv)
+    if args.resume:
+        args = resumed(p, args, "rde_sac")
+    for name in ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
+                 "eval_episodes"]:
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.replay_ratio > 0:
+        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
+    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
+        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
+    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.alpha_init > 0):
+        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
+    args.env_id = resolve_env_id(args.env, p.error)
+    if args.lr is None:
+        args.lr = 1e-4 if args.env_id == "dm_control/humanoid-run-v0" else 3e-4  # Table 4, on the resolved task
+    if not (args.lr > 0 and all(math.isfinite(v) for v in (args.lr, args.alpha_init, args.beta))):
+        p.error(f"need --lr > 0 and finite --lr, --alpha-init and --beta, got {args.lr}, {args.alpha_init}, {args.beta}")
+    if not 0 <= args.seed < 2**32:
+        p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
+    args.script, args.method = "rde_sac", method_name("SAC", args.num_members, args.reset_interval)
+    if args.tensorboard:
+        try:
+            import torch.utils.tensorboard  # noqa: F401
+        except ImportError:
+            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
+    return args
 
-    def __init__(self, path, fields, keep=None):
-        if keep is not None:
-            with open(path, newline="") as f:
-                lines = f.readlines()[:keep + 1]
-            with open(path, "w", newline="") as f:
-                f.writelines(lines)
-        self.file = open(path, "a" if keep is not None else "w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        self.rows = keep or 0
-        if keep is None:
-            self.writer.writeheader()
-            self.file.flush()
 
-    def write(self, row):
-        self.writer.writerow(row)
-        self.file.flush()
-        self.rows += 1
+def resolve_env_id(name, error):
+    """The gymnasium id of a DMC task named as the paper does ('cheetah-run') or of a continuous gymnasium task."""
+    import gymnasium as gym
+    try:
+        import shimmy  # noqa: F401  (registers dm_control/<domain>-<task>-v0)
+        dmc = [i[len("dm_control/"):-len("-v0")] for i in gym.registry
+               if i.startswith("dm_control/") and i != "dm_control/compatibility-env-v0"]
+    except ImportError:
+        dmc = []
+    if name in dmc:
+        return f"dm_control/{name}-v0"
+    if name in gym.registry:
+        try:
+            probe = gym.make(name)
+        except Exception as e:  # e.g. an optional dependency of that environment is missing
+            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+        space = probe.action_space
+        probe.close()
+        if not isinstance(space, gym.spaces.Box):
+            error(f"{name} has no continuous action space; SAC needs one")
+        return name
+    error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; the DMC tasks of Table 5 "
+          f"(e.g. cheetah-run, finger-turn_hard), any other DMC domain-task, or a gymnasium id with continuous "
+          f"actions, e.g. Pendulum-v1{'' if dmc else ' (DMC tasks need: pip install -r requirements.txt)'}")
+
+
+def make_env(env_id):
+    import gymnasium as gym
+    if env_id.startswith("dm_control/"):
+        import shimmy  # noqa: F401
+        logging.getLogger("absl").setLevel(logging.ERROR)  # MuJoCo's model-compiler deprecation notices
+    return gym.wrappers.FlattenObservation(gym.make(env_id))  # DMC observations are dicts
+
+
+def episode_seed(*keys):
+    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
+    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
 def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
+    """The whole run state, written to a temporary file and renamed: the previous checkpoint stays whole until
+    this one is."""
     state = {"script": "rde_sac", "num_members": ens.num_members, "ensemble": ens.state_dict(),
-             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": loop,
+             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                      "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
              # a copy of the filled rows: a slice would be saved with the whole capacity behind it
@@ -559,26 +556,13 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)  # atomic: the previous checkpoint stays whole until this one is
+    os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval):
+def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, device):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
-    except FileNotFoundError:
-        run_dir = os.path.dirname(path)
-        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
-                    if checkpoint_interval == 0 else
-                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
-                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != "rde_sac":
-        usage_error(f"{path} was not written by rde_sac.py")
-    if state["num_members"] != ens.num_members:
-        usage_error(f"{path} holds {state['num_members']} members, the run's config {ens.num_members}")
+    state = read_checkpoint(path, "rde_sac", ens.num_members, checkpoint_interval)
     try:
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
@@ -593,23 +577,7 @@ def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval):
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-    return state["loop"]
-
-
-RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
-
-
-def claim_run_dir(run_dir, overwrite):
-    """Never lose a run: a folder that holds another run's logs is refused (one line), unless --overwrite,
-    which removes those logs first. Called before anything is written."""
-    found = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else [])
-                   if f in RUN_FILES or f.startswith("events.out.tfevents."))
-    if found and not overwrite:
-        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
-                    f"--resume {run_dir} to continue that run, or --overwrite to replace it")
-    for f in found:
-        os.remove(os.path.join(run_dir, f))
-    os.makedirs(run_dir, exist_ok=True)
+    return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 
 def save_model(path, ens, args):
@@ -617,183 +585,212 @@ def save_model(path, ens, args):
     os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
 
 
-def speed_note(seconds_per_step, steps_left, device, quick_run):
-    """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
-    seconds = seconds_per_step * steps_left
-    days = int(seconds // 86400)
-    eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600
-           else f"{seconds / 60:.0f} min")
-    note = (f"{1 / seconds_per_step:.1f} env steps/s after the first updates: the remaining {steps_left} steps "
-            f"take about {eta} on the {device.type.upper()}")
-    if device.type == "cpu" and days:
-        note += f"; paper scale needs a GPU (--cuda), or a quick CPU run: {quick_run}"
-    return note
+# ----------------------------------------------------------------------------- the same in every script
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def reset_due(ens, optimizers, num_resets, global_step, grad_step, replay_ratio, reset_interval, log, write):
-    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step
-    `global_step`, each written to resets.csv and printed. Returns the number of resets done."""
-    while num_resets < num_resets_due(global_step, reset_interval, ens.num_members, replay_ratio):
-        member = oldest_member(num_resets, ens.num_members)  # theta_k: the member reset longest ago
-        reset_member(ens, optimizers, member)
-        num_resets += 1
-        log.write({"global_step": global_step, "grad_step": grad_step, "member": member})
-        write(f"step {global_step}: reset member {member}")
-    return num_resets
+def usage_error(message):
+    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+    Parser(prog=os.path.basename(__file__)).error(message)
 
 
-QUICK_RUN = "--hidden-size 256 --batch-size 256 --total-timesteps 100000"  # what a CPU does in hours
+def integer(text):
+    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
+    return int(value)
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+def ratio(text):
+    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+
+
+def method_name(base, num_members, reset_interval):
+    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
+    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
+def did_you_mean(name, candidates):
+    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+def resumed(p, args, script):
+    """--resume: the run's own config.json; flags added since the run was started take their defaults, and only
+    --cuda and --progress-bar come from the command line."""
+    try:
+        with open(os.path.join(args.resume, "config.json")) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
+    if not isinstance(config, dict) or config.get("script") != script:
+        p.error(f"--resume {args.resume}: not a run of {script}.py")
+    values = {**vars(p.parse_args([])), **config}
+    values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
+    values.pop("device", None)
+    return argparse.Namespace(**values)
+
+
+RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
+
+
+def claim_run_dir(args, device):
+    """The run folder, locked for this process (a lock the system drops when the process ends, however it ends).
+    A new run never takes a folder holding another run's logs (one line) unless --overwrite, which removes them;
+    then config.json is written. Returns the folder and its lock."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        lock = os.open(run_dir, os.O_RDONLY)  # the folder itself, so that the lock writes nothing into it
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        usage_error(f"{run_dir} is in use by another run that is still going")
+    except OSError as e:
+        usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
     if not args.resume:
-        claim_run_dir(run_dir, args.overwrite)
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
-
-    env, eval_env = make_env(args.env_id), make_env(args.env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    N, rr = args.num_members, exact_ratio(args.replay_ratio)
-    ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init).to(device)
-    optimizers = make_optimizers(ens, args.lr)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    target_entropy = -float(act_dim)  # SB3's (and the SAC paper's) -dim(A)
-    loop = {"global_step": 0, "grad_step": 0, "num_resets": 0, "episode": 0, "stats_sum": torch.zeros(4, N),
-            "stats_count": 0, "chosen_counts": torch.zeros(N, dtype=torch.long), "checkpointed_at": 0, "rows": {}}
-    if args.resume:
-        loop = load_checkpoint(checkpoint_path, ens, optimizers, rb, args.checkpoint_interval)  # before any log
-    else:
+        found = sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events.out.tfevents."))
+        if found and not args.overwrite:
+            usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
+                        f"--resume {run_dir} to continue that run, or --overwrite to replace it")
+        for f in found:
+            os.remove(os.path.join(run_dir, f))
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
-    rows = loop["rows"]
-    progress = CSVLog(os.path.join(run_dir, "progress.csv"),
-                      ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", "qf_loss",
-                       "qf_value", "actor_loss", "alpha_loss", "oldest", *[f"alpha_{k}" for k in range(N)],
-                       *[f"p_select_{k}" for k in range(N)]], rows.get("progress"))
-    evals = CSVLog(os.path.join(run_dir, "evals.csv"), ["global_step", "return_mean", "return_std"], rows.get("evals"))
-    resets = CSVLog(os.path.join(run_dir, "resets.csv"), ["global_step", "grad_step", "member"], rows.get("resets"))
-    writer = None
-    if args.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(run_dir, purge_step=loop["global_step"] + 1 if args.resume else None)
-    print(f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, device={device}; "
-          f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
-          file=sys.stderr, flush=True)  # on its own line, before the bar
-    from tqdm import tqdm
-    bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
-               mininterval=1.0)
+    return run_dir, lock
 
-    grad_step, num_resets, episode = loop["grad_step"], loop["num_resets"], loop["episode"]
-    stats_sum, stats_count = loop["stats_sum"].to(device), loop["stats_count"]
-    chosen_counts, checkpointed_at = loop["chosen_counts"], loop["checkpointed_at"]
-    # A checkpoint holds the agent before the resets of its step (they come after its evaluation): do them now.
-    num_resets = reset_due(ens, optimizers, num_resets, loop["global_step"], grad_step, rr, args.reset_interval,
-                           resets, bar.write)
-    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
-    ep_return, ep_length = 0.0, 0
-    last_row_time, last_row_step, eval_time, eval_seconds = time.time(), loop["global_step"], 0.0, 0.0
-    first_update = None  # (time, env step, eval seconds) at this process's first update, for speed_note
-    tb_names = {"episodic_return": "charts/episodic_return", "episodic_length": "charts/episodic_length",
-                "SPS": "charts/SPS", "qf_loss": "losses/qf_loss", "qf_value": "losses/qf_values",
-                "actor_loss": "losses/actor_loss", "alpha_loss": "losses/alpha_loss"}
+
+def read_checkpoint(path, script, num_members, checkpoint_interval):
+    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
     try:
-        for global_step in range(loop["global_step"] + 1, args.total_timesteps + 1):
-            # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_select (Eq. 2).
-            if global_step <= args.learning_starts:
-                action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
-            else:
-                action_t, chosen = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device),
-                                                    args.beta, num_resets)
-                action = torch.cat([action_t, chosen.to(action_t.dtype)]).cpu().numpy()  # the step's one host sync
-                action, chosen = action[:-1], int(action[-1])
-                chosen_counts[chosen] += 1
-            # Alg. 1: execute a_t, store the transition in D.
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            rb.add(obs, action, reward, next_obs, terminated)
-            obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1
-            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
-            while grad_step < num_updates_due(global_step, args.learning_starts, rr):
-                stats_sum += sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
-                                        target_entropy)
-                stats_count, grad_step = stats_count + 1, grad_step + 1
-            if first_update is None and stats_count:
-                first_update = (time.time(), global_step, eval_seconds)
-            elif first_update and global_step == first_update[1] + 100:
-                seconds = time.time() - first_update[0] - (eval_seconds - first_update[2])
-                bar.write(speed_note(seconds / 100, args.total_timesteps - global_step, device, QUICK_RUN))
-            episode_ended = terminated or truncated
-            if episode_ended:
-                now = time.time()
-                sps = (global_step - last_row_step) / max(now - last_row_time - eval_time, 1e-9)
-                alpha = ens.log_alpha.detach().exp().cpu()
-                taken = chosen_counts / max(int(chosen_counts.sum()), 1)
-                row = {"global_step": global_step, "grad_step": grad_step, "episodic_return": ep_return,
-                       "episodic_length": ep_length, "SPS": round(sps, 1), "oldest": oldest_member(num_resets, N),
-                       **{f"alpha_{k}": float(alpha[k]) for k in range(N)},
-                       **{f"p_select_{k}": float(taken[k]) if chosen_counts.sum() else "" for k in range(N)}}
-                if stats_count:
-                    stats = (stats_sum / stats_count).mean(dim=1).tolist()
-                    row.update(zip(["qf_loss", "qf_value", "actor_loss", "alpha_loss"], stats))
-                progress.write(row)
-                if writer:
-                    for name, tag in tb_names.items():
-                        if name in row:
-                            writer.add_scalar(tag, row[name], global_step)
-                    writer.add_scalar("losses/alpha", float(alpha.mean()), global_step)
-                bar.set_postfix(ret=f"{ep_return:.1f}", resets=num_resets, refresh=False)  # the bar's rate is live
-                stats_sum.zero_()
-                stats_count, eval_time, last_row_time, last_row_step = 0, 0.0, now, global_step
-                chosen_counts.zero_()
-                episode += 1
-                obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
-                ep_return, ep_length = 0.0, 0
-            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
-            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
-            if global_step % args.eval_interval == 0 or global_step == args.total_timesteps:
-                start = time.time()
-                mean, std = evaluate(ens, eval_env, args.eval_episodes, args.beta, num_resets, device, args.seed,
-                                     global_step)
-                evals.write({"global_step": global_step, "return_mean": mean, "return_std": std})
-                if writer:
-                    writer.add_scalar("eval/episodic_return", mean, global_step)
-                bar.write(f"step {global_step}: eval return {mean:.2f} +- {std:.2f}")
-                eval_time += time.time() - start
-                eval_seconds += time.time() - start
-            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
-            if (episode_ended and args.checkpoint_interval
-                    and global_step // args.checkpoint_interval > checkpointed_at // args.checkpoint_interval):
-                checkpointed_at = global_step
-                save_checkpoint(checkpoint_path, ens, optimizers, rb, {
-                    "global_step": global_step, "grad_step": grad_step, "num_resets": num_resets, "episode": episode,
-                    "stats_sum": stats_sum.cpu(), "stats_count": stats_count, "chosen_counts": chosen_counts,
-                    "checkpointed_at": checkpointed_at,
-                    "rows": {"progress": progress.rows, "evals": evals.rows, "resets": resets.rows}},
-                    args.checkpoint_buffer == "yes")
-            if global_step == args.total_timesteps and args.save_model:
-                save_model(os.path.join(run_dir, "model.pt"), ens, args)
-            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
-            num_resets = reset_due(ens, optimizers, num_resets, global_step, grad_step, rr, args.reset_interval,
-                                   resets, bar.write)
-            bar.update(1)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; logs so far are in {run_dir}", file=sys.stderr)
-        sys.exit(130)
-    finally:
-        bar.close()
-        if writer:
-            writer.close()
-    env.close()
-    eval_env.close()
-    return run_dir
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
+    except FileNotFoundError:
+        run_dir = os.path.dirname(path)
+        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
+                    if checkpoint_interval == 0 else
+                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
+                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
+    except Exception as e:
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    if not isinstance(state, dict) or state.get("script") != script:
+        usage_error(f"{path} was not written by {script}.py")
+    if state["num_members"] != num_members:
+        usage_error(f"{path} holds {state['num_members']} members, the run's config {num_members}")
+    return state
+
+
+class RunLog:
+    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, every row
+    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines printed above it. On
+    --resume each CSV is cut, atomically, to the rows the checkpoint counts (loop.rows, kept here)."""
+
+    def __init__(self, args, device, loop, fields, stats, title, quick_run):
+        self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
+        self.run_dir, self.lock = claim_run_dir(args, device)
+        run_dir = self.run_dir
+        for name, columns in fields.items():
+            path = os.path.join(run_dir, name + ".csv")
+            if args.resume:
+                try:
+                    with open(path, newline="") as f:
+                        lines = f.readlines()
+                except OSError as e:
+                    usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
+                if len(lines) < loop.rows[name] + 1 or not lines[loop.rows[name]].endswith("\n"):
+                    usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was "
+                                f"cut or replaced; start the run again in another folder")
+                with open(path + ".tmp", "w", newline="") as f:
+                    f.writelines(lines[:loop.rows[name] + 1])
+                os.replace(path + ".tmp", path)
+            self.files[name] = open(path, "a" if args.resume else "w", newline="")
+            self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
+            if not args.resume:
+                self.writers[name].writeheader()
+                self.files[name].flush()
+        if args.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+        print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {run_dir}",
+              file=sys.stderr, flush=True)  # on its own line, before the bar
+        from tqdm import tqdm
+        self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
+                        unit="step", mininterval=1.0)
+        self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
+        self.cpu = device.type == "cpu"
+        self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
+
+    def write(self, loop, name, row):
+        self.writers[name].writerow(row)
+        self.files[name].flush()
+        loop.rows[name] += 1
+        for key, value in row.items() if self.tb and name != "resets" else []:
+            if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
+                group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
+                self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
+
+    def rate(self, since, step):
+        """Env steps per second since `since` (time, env step, eval seconds), evaluation time left out."""
+        return (step - since[1]) / max(time.time() - since[0] - (self.eval_seconds - since[2]), 1e-9)
+
+    def episode(self, loop, extra):
+        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen;
+        then the sums start again for the next one."""
+        counts, step = loop.chosen_counts.tolist(), loop.global_step
+        row = {"global_step": step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
+               "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
+               "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
+               **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
+        if loop.stats_count:
+            row.update(zip(self.stats, (loop.stats_sum / loop.stats_count).mean(dim=1).tolist()))
+        self.write(loop, "progress", row)
+        self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
+        self.last_row = (time.time(), step, self.eval_seconds)
+        loop.stats_sum.zero_()
+        loop.chosen_counts.zero_()
+        loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
+
+    def evaluation(self, loop, row, seconds):
+        self.write(loop, "evals", {"global_step": loop.global_step, **row})
+        self.eval_seconds += seconds
+        self.bar.write(f"step {loop.global_step}: eval return {row['return_mean']:.2f} +- {row['return_std']:.2f}")
+
+    def reset(self, loop, member):
+        self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
+        self.bar.write(f"step {loop.global_step}: reset member {member}")
+
+    def step(self, loop):
+        """The bar moves on; 100 env steps after this process's first update, what the rest of the run costs (paper
+        scale on a CPU takes weeks, benchmarks/throughput.py times Table 4's step: then it says what to do)."""
+        self.bar.update(1)
+        if self.first_update is None and loop.grad_step:
+            self.first_update = (time.time(), loop.global_step, self.eval_seconds)
+        elif self.first_update and loop.global_step == self.first_update[1] + 100:
+            rate, left = self.rate(self.first_update, loop.global_step), self.total - loop.global_step
+            hint = f"; paper scale needs a GPU (--cuda), or a quick CPU run: {self.quick_run}"
+            self.bar.write(f"{rate:.1f} env steps/s after the first updates: the remaining {left} steps take about "
+                           f"{left / rate / 3600:.1f} h" + (hint if left / rate > 86400 and self.cpu else ""))
+
+    def close(self):
+        os.close(self.lock)
+        self.bar.close()
+        for f in self.files.values():
+            f.close()
+        if self.tb:
+            self.tb.close()
 
 
 if __name__ == "__main__":

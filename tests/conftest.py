@@ -58,7 +58,7 @@ def stop_at_the_second_checkpoint(R, flags, tmp_path, monkeypatch):
     save, steps = R.save_checkpoint, []
 
     def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
-        steps.append(loop["global_step"])
+        steps.append(loop.global_step)
         if len(steps) == 2:
             raise KeyboardInterrupt
         save(path, ens, optimizers, rb, loop, with_buffer)

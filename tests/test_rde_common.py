@@ -197,8 +197,8 @@ def test_ensemble_adam_state_follows_its_parameters_device_after_a_load(R):
 # ----------------------------------------------------------------------------- the copies stay copies
 @pytest.mark.parametrize("name", ["Parser", "usage_error", "integer", "ratio", "method_name", "did_you_mean",
                                   "EnsembleAdam", "selection_probs", "exact_ratio", "num_updates_due",
-                                  "num_resets_due", "oldest_member", "CSVLog", "claim_run_dir", "save_model",
-                                  "speed_note"])
+                                  "num_resets_due", "oldest_member", "resumed", "claim_run_dir", "read_checkpoint",
+                                  "RunLog"])
 def test_the_shared_pieces_are_the_same_in_every_script(name):
     """The single-file style repeats these in each script; a fix made in one copy must reach the others."""
     import inspect
