@@ -409,7 +409,7 @@ def main(argv=None):
         "--hidden-size 256 --batch-size 256 --total-timesteps 100000")
     checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
     try:
-        reset_due(ens, optimizers, loop, args, log)  # a checkpoint is taken before the resets of its step
+        reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint is taken before the resets of its step
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
         while loop.global_step < args.total_timesteps:
             loop.global_step += 1
@@ -448,7 +448,7 @@ def main(argv=None):
                 save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
             if t == args.total_timesteps and args.save_model:
                 save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
-            reset_due(ens, optimizers, loop, args, log)
+            reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
             log.step(loop)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
@@ -460,9 +460,9 @@ def main(argv=None):
     return log.run_dir
 
 
-def reset_due(ens, optimizers, loop, args, log):
+def reset_due(ens, optimizers, loop, reset_interval, rr, log):
     """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
-    while loop.num_resets < num_resets_due(loop.global_step, args.reset_interval, ens.num_members, args.replay_ratio):
+    while loop.num_resets < num_resets_due(loop.global_step, reset_interval, ens.num_members, rr):
         k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
         reset_member(ens, optimizers, k)
         loop.num_resets += 1
@@ -766,7 +766,7 @@ class RunLog:
     def evaluation(self, loop, row, seconds):
         self.write(loop, "evals", {"global_step": loop.global_step, **row})
         self.eval_seconds += seconds
-        self.bar.write(f"step {loop.global_step}: eval return {row['return_mean']:.2f} +- {row['return_std']:.2f}")
+        self.bar.write(f"step {loop.global_step}: eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
 
     def reset(self, loop, member):
         self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
