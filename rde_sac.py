@@ -701,21 +701,22 @@ class RunLog:
     def __init__(self, args, device, loop, fields, stats, title, quick_run):
         self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
         self.run_dir, self.lock = claim_run_dir(args, device)
-        run_dir = self.run_dir
+        paths, kept = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}, {}
+        for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
+            try:
+                with open(path, newline="") as f:
+                    kept[name] = f.readlines()[:loop.rows[name] + 1]
+            except OSError as e:
+                usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
+            if len(kept[name]) < loop.rows[name] + 1 or not kept[name][-1].endswith("\n"):
+                usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was cut or "
+                            f"replaced; start the run again in another folder")
         for name, columns in fields.items():
-            path = os.path.join(run_dir, name + ".csv")
+            path = paths[name]
             if args.resume:
-                try:
-                    with open(path, newline="") as f:
-                        lines = f.readlines()
-                except OSError as e:
-                    usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
-                if len(lines) < loop.rows[name] + 1 or not lines[loop.rows[name]].endswith("\n"):
-                    usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was "
-                                f"cut or replaced; start the run again in another folder")
                 with open(path + ".tmp", "w", newline="") as f:
-                    f.writelines(lines[:loop.rows[name] + 1])
-                os.replace(path + ".tmp", path)
+                    f.writelines(kept[name])
+                os.replace(path + ".tmp", path)  # atomic: the whole log or the cut one, never half of it
             self.files[name] = open(path, "a" if args.resume else "w", newline="")
             self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
             if not args.resume:
@@ -723,8 +724,8 @@ class RunLog:
                 self.files[name].flush()
         if args.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(run_dir, purge_step=loop.global_step + 1 if args.resume else None)
-        print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {run_dir}",
+            self.tb = SummaryWriter(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+        print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
               file=sys.stderr, flush=True)  # on its own line, before the bar
         from tqdm import tqdm
         self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,

@@ -197,3 +197,55 @@ def test_resume_of_a_folder_that_is_not_a_run(tmp_path):
     for script in SCRIPTS:
         r = run_cli(script, "--resume", str(tmp_path / "nothing"))
         assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "config.json" in r.stderr
+
+
+def start(script, *flags):
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, f"{script}.py"), *map(str, flags)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(path, proc, seconds=240):
+    deadline = time.time() + seconds
+    while not os.path.exists(path) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the first run ended before the second started"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_one_writer_per_run_folder_and_a_dead_runs_lock_is_free(script, tmp_path):
+    """Two runs into one --log-dir: while the first runs, a second is refused in one line (with --overwrite too,
+    and a --resume of the first) and writes nothing; once the first is killed (-9: no clean-up of its own), its
+    lock is gone with it and the folder can be used again."""
+    run_dir = str(tmp_path / "race")
+    first = start(script, *TINY[script], "--total-timesteps", 100_000, "--log-dir", run_dir)
+    wait_for(os.path.join(run_dir, "checkpoint.pt"), first)
+    for flags in (TINY[script] + ["--overwrite", "--seed", "2", "--log-dir", run_dir], ["--resume", run_dir]):
+        r = run_cli(script, *flags)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and f"{run_dir} is in use by another run" in lines[0], r.stderr
+    assert first.poll() is None, "the first run ended before the second was refused"
+    first.send_signal(signal.SIGKILL)
+    assert first.wait() == -signal.SIGKILL
+    assert json.load(open(os.path.join(run_dir, "config.json")))["seed"] == 1  # the refused run wrote nothing
+    r = run_cli(script, *TINY[script], "--total-timesteps", 300, "--overwrite", "--seed", 2, "--log-dir", run_dir)
+    assert r.returncode == 0, r.stderr
+    assert json.load(open(os.path.join(run_dir, "config.json")))["seed"] == 2
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_resume_refuses_a_log_shorter_than_its_checkpoint_counts_and_leaves_the_folder_as_it_was(script, tmp_path):
+    run_dir = str(tmp_path / "cut")
+    load(script).main(TINY[script] + ["--total-timesteps", "900", "--log-dir", run_dir])
+    for name, cut in [("progress.csv", lambda lines: []), ("evals.csv", lambda lines: lines[:2]),
+                      ("resets.csv", lambda lines: lines[:-1] + [lines[-1][:-3]])]:  # emptied, rows lost, half a row
+        path = os.path.join(run_dir, name)
+        whole = open(path).read()
+        open(path, "w").writelines(cut(whole.splitlines(keepends=True)))
+        before = folder_digest(run_dir)
+        r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and f"{path} holds fewer rows than" in lines[0], r.stderr
+        assert folder_digest(run_dir) == before
+        open(path, "w").write(whole)
+    r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
+    assert r.returncode == 0, r.stderr

@@ -302,6 +302,11 @@ def test_sac_sr_sac_and_rde_sac_flag_settings_run(tmp_run, flags, method, member
     (["--num-members", "0"], "--num-members must be >= 1"),
     (["--reset-interval", "-5"], "must be >= 0"),
     (["--batch-size", "x"], "invalid count: 'x'"),
+    (["--seed", "-1"], "--seed must lie in [0, 2**32)"),
+    (["--seed", "1e12"], "--seed must lie in [0, 2**32)"),
+    (["--lr", "inf"], "need --lr > 0 and finite"),
+    (["--alpha-init", "inf"], "need --lr > 0 and finite"),
+    (["--beta", "nan"], "need --lr > 0 and finite"),
 ])
 def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     r = run_cli("rde_sac", *flags, cwd=tmp_path)

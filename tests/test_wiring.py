@@ -290,6 +290,16 @@ def test_a_folder_holding_another_runs_logs_is_refused_unless_overwrite(script, 
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+def test_a_log_dir_that_cannot_be_a_folder_is_one_line(script, tmp_path):
+    (tmp_path / "notes.txt").write_text("a file the user has\n")
+    for log_dir in [str(tmp_path / "notes.txt"), "/proc/no-such-run"]:
+        r = run_cli(script, *tiny(script, "--total-timesteps", 250, "--log-dir", log_dir), cwd=tmp_path)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and f"cannot use {log_dir} as a run folder" in lines[0], r.stderr
+    assert (tmp_path / "notes.txt").read_text() == "a file the user has\n"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
 def test_resume_of_a_run_without_a_checkpoint_says_why(script, tmp_path):
     for interval, message in [(1000, "has no checkpoint yet: the first is written at the first episode end after "
                                      "step 1000"), (0, "it was run with --checkpoint-interval 0")]:
