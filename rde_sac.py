@@ -66,6 +66,8 @@ def arguments():
     g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
     g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
+    g("--threads", type=integer, default=0, help="torch's CPU threads; 0: as many as the cores other processes "
+      "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
     g("--checkpoint-interval", type=integer, default=100_000,
       help="env steps between checkpoints, each written at the next episode end; 0 = none")
@@ -149,7 +151,8 @@ class Ensemble(nn.Module):
         y = torch.tanh(x)
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
                     - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)).sum(-1)  # tanh change of variables
-        return y * self.action_scale + self.action_bias, log_prob, torch.tanh(mean) * self.action_scale + self.action_bias
+        scale, bias = self.action_scale, self.action_bias
+        return y * scale + bias, log_prob, torch.tanh(mean) * scale + bias
 
     def q(self, obs, action, target=False, member=None):
         """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A] (one per member).
@@ -409,7 +412,7 @@ def main(argv=None):
         "--hidden-size 256 --batch-size 256 --total-timesteps 100000")
     checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
     try:
-        reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint is taken before the resets of its step
+        reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
         while loop.global_step < args.total_timesteps:
             loop.global_step += 1
@@ -491,7 +494,10 @@ def parse_args(argv=None):
     if args.lr is None:
         args.lr = 1e-4 if args.env_id == "dm_control/humanoid-run-v0" else 3e-4  # Table 4, on the resolved task
     if not (args.lr > 0 and all(math.isfinite(v) for v in (args.lr, args.alpha_init, args.beta))):
-        p.error(f"need --lr > 0 and finite --lr, --alpha-init and --beta, got {args.lr}, {args.alpha_init}, {args.beta}")
+        p.error(f"need --lr > 0 and finite --lr, --alpha-init and --beta, got {args.lr}, {args.alpha_init}, "
+                f"{args.beta}")
+    if args.threads < 0:
+        p.error(f"--threads must be >= 0, got {args.threads}")
     if not 0 <= args.seed < 2**32:
         p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
     args.script, args.method = "rde_sac", method_name("SAC", args.num_members, args.reset_interval)
@@ -731,7 +737,7 @@ class RunLog:
         self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
                         unit="step", mininterval=1.0)
         self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
-        self.cpu = device.type == "cpu"
+        self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
         self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
 
     def write(self, loop, name, row):
@@ -760,6 +766,7 @@ class RunLog:
         self.write(loop, "progress", row)
         self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
         self.last_row = (time.time(), step, self.eval_seconds)
+        self.threads.fit()
         loop.stats_sum.zero_()
         loop.chosen_counts.zero_()
         loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
@@ -792,6 +799,43 @@ class RunLog:
             f.close()
         if self.tb:
             self.tb.close()
+
+
+class Threads:
+    """torch's intra-op threads on a CPU, fitted to the cores that other processes leave free (from /proc/stat,
+    less this process's own CPU time). One thread per core, torch's default, spins waiting for a core that another
+    busy process holds: with one busy process on 2 cores a run was 11x slower (docs/speed.md). A count of threads
+    does not change a run's numbers (checked: same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it."""
+
+    def __init__(self, threads):
+        env = os.environ.get("OMP_NUM_THREADS", "")
+        self.fixed = threads or (int(env) if env.isdigit() else 0)
+        self.cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        if self.fixed:
+            torch.set_num_threads(self.fixed)
+        elif os.path.exists("/proc/stat"):
+            self.last = self.read()
+            time.sleep(0.2)
+            self.fit()
+
+    @staticmethod
+    def read():
+        with open("/proc/stat") as f:
+            ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+        own = os.times()
+        return sum(ticks), ticks[3] + ticks[4], own.user + own.system
+
+    def fit(self):
+        if self.fixed or not hasattr(self, "last"):
+            return
+        now, (total, idle, own) = self.read(), self.last
+        self.last, hz, cpus = now, os.sysconf("SC_CLK_TCK"), os.cpu_count() or 1
+        wall = (now[0] - total) / hz / cpus  # seconds since the last reading
+        if wall > 0:
+            others = ((now[0] - total) - (now[1] - idle)) / hz / wall - (now[2] - own) / wall  # cores kept busy
+            threads = max(1, min(self.cores, round(self.cores - others)))
+            if threads != torch.get_num_threads():
+                torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

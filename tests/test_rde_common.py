@@ -209,3 +209,29 @@ def test_the_shared_pieces_are_the_same_in_every_script(name):
 def test_the_files_a_run_owns_are_the_same_in_every_script():
     """claim_run_dir (the same in every script) refuses a folder holding any of RUN_FILES: one list for all."""
     assert len({tuple(load(script).RUN_FILES) for script in SCRIPTS}) == 1
+
+
+# ----------------------------------------------------------------------------- threads
+def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
+    """Threads(0) reads /proc/stat's busy ticks less this process's own CPU time: on 4 cores, 4 threads when the
+    others are idle, 3 beside one busy process, 1 (never 0) when all are taken; a fixed count is left alone."""
+    import os
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(os, "sysconf", lambda name: 100)
+    monkeypatch.setattr(R.time, "sleep", lambda s: None)
+    before = torch.get_num_threads()
+    try:
+        for others, own, expected in [(0.0, 1.0, 4), (1.0, 1.0, 3), (2.2, 0.5, 2), (4.0, 0.0, 1)]:
+            # one second of wall time on 4 cores: 400 ticks, of which (others + own) * 100 busy
+            readings = iter([(0, 0, 0.0), (400, 400 - round((others + own) * 100), own)])
+            monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
+            R.Threads(0)
+            assert torch.get_num_threads() == expected, (others, own)
+        R.Threads(2)
+        assert torch.get_num_threads() == 2
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        assert R.Threads(0).fixed == 1 and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
