@@ -7,6 +7,7 @@ Agents", NeurIPS 2023. Reads the run folders that rde_sac.py, rde_dqn.py and rde
     p_select_<task>_rr<RR>_<method>.png     empirical selection probability of each member (Fig. 4b)
     collapse.md, collapse_resets.csv         retention of the normalised return after each reset
     iqm_<X>.png, iqm.md, scores_<X>.md       IQM with stratified-bootstrap intervals (Fig. 2), per-task tables
+    paper.csv (and in scores_DQN.md)         the paper's Tables 10-11 (paper/scores.csv) beside the runs of their cells
     report.md                                all of it on one page
 
     python report.py runs/ --out report/
@@ -129,7 +130,8 @@ def load_run(run_dir, label_by=()):
     evals = {k: v[order] for k, v in evals.items()}
     resets = read_columns(os.path.join(run_dir, "resets.csv"), ["global_step", "member"], optional=True)
     return {"dir": run_dir, "config": config, "algo": base_algorithm(config), "family": method_family(config),
-            "method": method_label(config, label_by), "task": str(config["env"]), "rr": float(config["replay_ratio"]),
+            "method": method_label(config, label_by), "task": str(config["env"]),
+            "env_id": str(config.get("env_id") or config["env"]), "rr": float(config["replay_ratio"]),
             "seed": config.get("seed"), "total": int(config["total_timesteps"]), "evals": evals,
             "progress": read_columns(os.path.join(run_dir, "progress.csv"), ["global_step"], optional=True),
             "resets": resets.get("global_step", np.array([])), "reset_members": resets.get("member", np.array([])),
@@ -358,6 +360,125 @@ def base_normalisers(algo, tasks, scores, randoms, mode):
 
 
 # ---------------------------------------------------------------------------------------------
+# The paper's numbers: Tables 10 (Atari-100k) and 11 (MiniGrid) as printed, in paper/scores.csv, beside the
+# runs that cover their cells. Fig. 2a and 3 (DMC) have no table in the paper, so DMC runs have nothing to meet.
+# ---------------------------------------------------------------------------------------------
+PAPER_SCORES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "paper", "scores.csv")
+PAPER_TABLES = {"10": "Atari-100k", "11": "MiniGrid"}
+# The env steps of the paper's protocol: Atari-100k's 100k (App. B.2); MiniGrid's the paper does not print, its
+# curves' x-axes are in units of 1e6 steps, and rde_dqn.py's MiniGrid default is 1e6.
+PROTOCOL_STEPS = {"10": 100_000, "11": 1_000_000}
+
+
+def read_paper_scores():
+    """paper/scores.csv beside report.py as a list of rows (replay_ratio and score also as floats); none where
+    the file is absent (report.py copied alone)."""
+    if not os.path.exists(PAPER_SCORES):
+        return []
+    with open(PAPER_SCORES, newline="") as f:
+        return [{**row, "rr": float(row["replay_ratio"]), "value": float(row["score"])} for row in csv.DictReader(f)]
+
+
+def final_step(run):
+    return int(run["evals"]["global_step"][-1])
+
+
+def protocol_scores(runs, steps):
+    """The final evaluations of the runs whose final evaluation is at the protocol's `steps` (the paper's tables
+    report a score at the end of training), and how many runs ended shorter or longer."""
+    final = [float(r["evals"]["return_mean"][-1]) for r in runs if final_step(r) == steps]
+    return final, sum(final_step(r) < steps for r in runs), sum(final_step(r) > steps for r in runs)
+
+
+def paper_verdict(paper_value, lo, hi, runs):
+    if runs < 2:
+        return "one run: no interval, not compared"
+    return "inside" if lo <= paper_value <= hi else "outside"
+
+
+def paper_cell_row(cell, runs, args):
+    """One per-task cell: the runs' final evaluation, mean over seeds and its 95% bootstrap interval, beside
+    the paper's number; runs of another length than the protocol are labelled and never compared."""
+    steps = PROTOCOL_STEPS[cell["table"]]
+    final, shorter, longer = protocol_scores(runs, steps)
+    row = {"table": cell["table"], "task": cell["task"], "method": cell["method"], "rr": cell["rr"],
+           "runs": len(runs), "mean": math.nan, "lo": math.nan, "hi": math.nan, "paper": cell["score"]}
+    if final:
+        row["mean"], row["lo"], row["hi"] = stratified_bootstrap_ci([final], stat=np.mean, reps=args.reps,
+                                                                    seed=args.seed)
+        row["verdict"] = paper_verdict(cell["value"], row["lo"], row["hi"], len(final))
+    else:
+        row["verdict"] = f"{'shorter' if shorter else 'longer'} than the paper's protocol ({steps} env steps): " \
+                         "not compared"
+    if final and shorter + longer:
+        row["verdict"] += f"; {shorter + longer} run(s) of another length than {steps} env steps left out"
+    return row
+
+
+def paper_aggregate_rows(paper, runs, args):
+    """Table 10's IQM and Mean rows, of the runs' final evaluations normalised as the paper normalises,
+    pooled over the runs of all games; compared only where the runs cover all 26 games."""
+    games = sorted({p["env_id"] for p in paper if p["table"] == "10" and p["env_id"]})
+    final = {key: protocol_scores(rs, PROTOCOL_STEPS["10"])[0]
+             for key, rs in group(runs, "env_id", "method", "rr").items()}
+    rows = []
+    for cell in [p for p in paper if p["table"] == "10" and p["task"] in ("IQM", "Mean")]:
+        per_task = normalised_by_dqn_at_rr1(final, games, cell["method"], cell["rr"])
+        if not per_task:
+            continue
+        point, lo, hi = stratified_bootstrap_ci(per_task, stat=iqm if cell["task"] == "IQM" else np.mean,
+                                                reps=args.reps, seed=args.seed)
+        runs_used = sum(len(t) for t in per_task)
+        if len(per_task) == len(games):
+            verdict = paper_verdict(cell["value"], lo, hi, runs_used)
+        else:
+            verdict = f"{len(per_task)} of {len(games)} games: not compared"
+        rows.append({"table": "10", "task": cell["task"], "method": cell["method"], "rr": cell["rr"],
+                     "runs": runs_used, "mean": point, "lo": lo, "hi": hi, "paper": cell["score"], "verdict": verdict})
+    return rows
+
+
+def normalised_by_dqn_at_rr1(final, games, method, rr):
+    """Per game, the final evaluations of `method` at `rr` divided by the mean final evaluation of DQN at RR 1
+    on that game: Table 10's normalisation, a plain ratio even where that mean is negative (Pong), as the
+    paper's IQM and Mean rows are (docs/report.md). Games without both, or with a mean of 0, are left out."""
+    per_task = []
+    for game in games:
+        scores, base = final.get((game, method, rr)), final.get((game, "DQN", 1.0))
+        if scores and base and np.mean(base) != 0:
+            per_task.append(np.array(scores) / np.mean(base))
+    return per_task
+
+
+def paper_comparison(runs, paper, args):
+    """The rows of the paper's tables that these runs cover: every per-task cell with a run of the same task,
+    method and replay ratio, then Table 10's IQM and Mean rows."""
+    by_cell = group(runs, "env_id", "method", "rr")
+    rows = [paper_cell_row(p, by_cell[p["env_id"], p["method"], p["rr"]], args) for p in paper
+            if (p["env_id"], p["method"], p["rr"]) in by_cell]
+    return rows + paper_aggregate_rows(paper, runs, args)
+
+
+def paper_text(rows, args):
+    tables = " and ".join(f"Table {t} ({PAPER_TABLES[t]})" for t in sorted({r["table"] for r in rows}))
+    return (f"### Beside the paper's {tables}\n\nEach run's final evaluation (at the end of the paper's protocol: "
+            f"{PROTOCOL_STEPS['10']} env steps on Atari-100k, {PROTOCOL_STEPS['11']} on MiniGrid), mean over runs "
+            f"and 95% bootstrap interval ({args.reps} resamples), beside the paper's number as it prints it; inside: "
+            "the paper's number lies in the interval. IQM and Mean: of the final evaluations divided per game by "
+            "the runs' own DQN at RR 1, as the paper normalises, over all runs of all games.\n\n"
+            + md_table(["Table", "Task", "Method", "RR", "runs", "mean [95% interval]", "paper", "paper vs. interval"],
+                       [paper_row_cells(r) for r in rows]))
+
+
+def paper_row_cells(row):
+    digits = 3 if row["task"] in ("IQM", "Mean") else None
+    interval = f"{fmt(row['mean'], digits)} [{fmt(row['lo'], digits)}, {fmt(row['hi'], digits)}]" \
+        if math.isfinite(row["mean"]) else "–"
+    verdict = "**outside**" if row["verdict"] == "outside" else row["verdict"]
+    return [row["table"], row["task"], row["method"], rr_text(row["rr"]), row["runs"], interval, row["paper"], verdict]
+
+
+# ---------------------------------------------------------------------------------------------
 # Tables (Markdown and CSV)
 # ---------------------------------------------------------------------------------------------
 def fmt(x, digits=None):
@@ -555,7 +676,7 @@ def plot_iqm(plt, path, algo, rows, ylabel, args):
 
 
 # ---------------------------------------------------------------------------------------------
-# The report
+# The report: the runs read, then one section after another, each written to its own file and to report.md
 # ---------------------------------------------------------------------------------------------
 def load_runs(args):
     """The runs to report; every run folder left out is named on stderr with the reason, one line each."""
@@ -569,10 +690,9 @@ def load_runs(args):
             kept.append(r)
             continue
         print(f"report.py: left out {r['dir']}: {why}", file=sys.stderr)
-    runs = kept
-    if not runs:
+    if not kept:
         raise ReportError("no run with evaluations to report (all runs incomplete or without evals.csv rows)")
-    return runs
+    return kept
 
 
 def group(runs, *keys):
@@ -582,108 +702,186 @@ def group(runs, *keys):
     return out
 
 
+def write_text(path, text):
+    with open(path, "w") as f:
+        f.write(text)
+
+
 def report(args):
     runs = load_runs(args)
     os.makedirs(args.out, exist_ok=True)
     plt = import_pyplot() if args.figures else None
     table = read_random_scores(args.random_scores) if args.random_scores else None
-    by_task = group(runs, "task")
-    randoms = {t: random_score(t, rs, table) for (t,), rs in by_task.items()}
-    best = {t: float(max(np.nanmax(r["evals"]["return_mean"]) for r in rs)) for (t,), rs in by_task.items()}
-    page = ["# RDE report\n", f"{len(runs)} runs from {', '.join(args.paths)}: "
-            f"{len(by_task)} task(s), methods {', '.join(sorted({r['method'] for r in runs}, key=method_order))}.\n"]
-    write_csv(os.path.join(args.out, "runs.csv"),
-              [{**{k: r[k] for k in ["dir", "algo", "method", "task", "rr", "seed", "total", "complete"]},
-                "resets": len(r["resets"]), "score": run_score(r, args.last_evals)} for r in runs],
-              ["dir", "algo", "method", "task", "rr", "seed", "total", "complete", "resets", "score"])
+    randoms = {t: random_score(t, rs, table) for (t,), rs in group(runs, "task").items()}
+    write_runs_csv(runs, args)
+    page = [f"# RDE report\n", f"{len(runs)} runs from {', '.join(args.paths)}: {len(randoms)} task(s), methods "
+            f"{', '.join(sorted({r['method'] for r in runs}, key=method_order))}.\n"]
+    page += score_sections(runs, randoms, plt, args)
+    page.append(collapse_section(runs, randoms, args))
+    if plt:
+        page += figure_sections(runs, plt, args)
+    write_text(os.path.join(args.out, "report.md"), "\n".join(page))
+    return args.out
 
-    # --- IQM (Fig. 2) and the per-task tables laid out like the appendix's Atari and MiniGrid tables
-    scores = {}
-    for (task, method, rr), rs in group(runs, "task", "method", "rr").items():
-        scores[(task, method, rr)] = [run_score(r, args.last_evals) for r in rs]
-    iqm_rows, score_rows = [], []
+
+def write_runs_csv(runs, args):
+    fields = ["dir", "algo", "method", "task", "rr", "seed", "total", "complete"]
+    write_csv(os.path.join(args.out, "runs.csv"),
+              [{**{k: r[k] for k in fields}, "resets": len(r["resets"]), "score": run_score(r, args.last_evals)}
+               for r in runs], fields + ["resets", "score"])
+
+
+# --- scores: the per-task tables laid out like the appendix's Atari and MiniGrid tables, IQM (Fig. 2), cost
+IQM_LABELS = {"raw": "IQM of evaluation return", "base": "IQM of return / {X} at RR 1",
+              "base-random": "IQM of (return - random) / ({X} at RR 1 - random)"}
+
+
+def score_sections(runs, randoms, plt, args):
+    """Per base algorithm X: the score table (beside the paper's tables where the runs cover their cells), the
+    IQM table and figure, and the cost table of safe runs; scores.csv, iqm.csv, iqm.md and paper.csv for all."""
+    scores = {key: [run_score(r, args.last_evals) for r in rs]
+              for key, rs in group(runs, "task", "method", "rr").items()}
+    paper = read_paper_scores()
+    page, score_rows, iqm_rows, iqm_texts, paper_rows = [], [], [], [], []
     for (algo,), algo_runs in sorted(group(runs, "algo").items()):
         tasks = sorted({r["task"] for r in algo_runs})
         # the paper's layout: a column group per replay ratio, in each the same methods ("–" where absent)
         methods = sorted({r["method"] for r in algo_runs}, key=method_order)
         cols = [(rr, m) for rr in sorted({r["rr"] for r in algo_runs}) for m in methods]
-        maps, notes = base_normalisers(algo, tasks, scores, randoms, args.normalise)
-        ylabel = {"raw": "IQM of evaluation return", "base": f"IQM of return / {algo} at RR 1",
-                  "base-random": f"IQM of (return - random) / ({algo} at RR 1 - random)"}[args.normalise]
-        rows, norm = [], {}
-        for task in tasks:
-            cells = [scores.get((task, m, rr)) for rr, m in cols]
-            means = [float(np.mean(c)) if c else math.nan for c in cells]
-            with quiet():
-                top = np.nanmax(means)
-            rows.append([task] + [("**%s**" if v == top and len(cols) > 1 else "%s") % fmt(v) if c else "–"
-                                  for v, c in zip(means, cells)])
-            for (rr, m), c, v in zip(cols, cells, means):
-                if c:
-                    score_rows.append({"algo": algo, "task": task, "rr": rr, "method": m, "runs": len(c), "mean": v,
-                                       "std": float(np.std(c)), "normalised_mean":
-                                       float(np.mean(maps[task](np.array(c)))) if task in maps else math.nan})
-                    if task in maps:
-                        norm.setdefault((rr, m), []).append(maps[task](np.array(c, dtype=float)))
-        iqm_cells, mean_cells = [], []
-        for rr, m in cols:
-            per_task = norm.get((rr, m), [])
-            point, lo, hi = stratified_bootstrap_ci(per_task, reps=args.reps, seed=args.seed)
-            iqm_cells.append(fmt(point, 3))
-            mean_cells.append(fmt(float(np.mean(np.concatenate(per_task))), 3) if per_task else "–")
-            if per_task:
-                iqm_rows.append({"algo": algo, "method": m, "rr": rr, "iqm": point, "lo": lo, "hi": hi,
-                                 "runs": sum(len(t) for t in per_task), "tasks": len(per_task)})
         header = ["Task"] + [f"{m} (RR {rr_text(rr)})" for rr, m in cols]
-        text = (f"## {algo}: final evaluation return per task\n\nMean over seeds of each run's "
-                f"{'last evaluation' if args.last_evals == 1 else f'mean of its last {args.last_evals} evaluations'};"
-                f" the best of each row in bold. IQM and Mean rows: {ylabel.replace('IQM of ', '')}.\n\n"
-                + md_table(header, rows + [["IQM"] + iqm_cells, ["Mean"] + mean_cells]))
-        if notes:
-            text += "\n" + "\n".join(f"- {n}" for n in notes) + "\n"
-        with open(os.path.join(args.out, f"scores_{algo}.md"), "w") as f:
-            f.write(text)
+        maps, notes = base_normalisers(algo, tasks, scores, randoms, args.normalise)
+        ylabel = IQM_LABELS[args.normalise].format(X=algo)
+        rows, task_rows, normalised = per_task_rows(algo, tasks, cols, scores, maps)
+        iqm_row, mean_row, algo_iqm = aggregate_rows(algo, cols, normalised, args)
+        text = score_text(algo, header, rows + [iqm_row, mean_row], notes, ylabel, args)
+        algo_paper = paper_comparison(algo_runs, paper, args)
+        if algo_paper:
+            text += "\n" + paper_text(algo_paper, args)
+        write_text(os.path.join(args.out, f"scores_{algo}.md"), text)
         page.append(text)
-        mine = [r for r in iqm_rows if r["algo"] == algo]
-        if mine:
-            rrs = sorted({r["rr"] for r in mine})
-            labels = sorted({r["method"] for r in mine}, key=method_order)
-            cell = {(r["method"], r["rr"]): f"{r['iqm']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] ({r['runs']}/{r['tasks']})"
-                    for r in mine}
-            text = (f"## {algo}: IQM over runs and tasks (Fig. 2)\n\n{ylabel}; 95% stratified-bootstrap interval "
-                    f"({args.reps} resamples); (runs/tasks).\n\n"
-                    + md_table(["Method"] + [f"RR {rr_text(rr)}" for rr in rrs],
-                               [[m] + [cell.get((m, rr), "–") for rr in rrs] for m in labels]))
-            page.append(text)
+        if algo_iqm:
+            iqm_texts.append(iqm_text(algo, algo_iqm, ylabel, args))
+            page.append(iqm_texts[-1])
             if plt:
-                plot_iqm(plt, os.path.join(args.out, f"iqm_{algo}.png"), algo, mine, ylabel, args)
+                plot_iqm(plt, os.path.join(args.out, f"iqm_{algo}.png"), algo, algo_iqm, ylabel, args)
                 page.append(f"![IQM {algo}](iqm_{algo}.png)\n")
         safe_runs = [r for r in algo_runs if "cumulative_cost" in r["progress"]]
         if safe_runs:
-            cost = {}
-            for r in safe_runs:
-                final_cost = float(r["progress"]["cumulative_cost"][-1])
-                cost.setdefault((r["task"], r["rr"], r["method"]), []).append(final_cost)
-            text = (f"## {algo}: cumulative training cost per task (Fig. 6, second row)\n\nMean over seeds of the "
-                    "cumulative cost of all training episodes at the end of the run.\n\n"
-                    + md_table(header, [[t] + [fmt(float(np.mean(cost[(t, rr, m)]))) if (t, rr, m) in cost else "–"
-                                               for rr, m in cols] for t in tasks]))
-            with open(os.path.join(args.out, f"cost_{algo}.md"), "w") as f:
-                f.write(text)
-            page.append(text)
+            page.append(cost_text(algo, safe_runs, header, tasks, cols))
+            write_text(os.path.join(args.out, f"cost_{algo}.md"), page[-1])
+        score_rows, iqm_rows, paper_rows = score_rows + task_rows, iqm_rows + algo_iqm, paper_rows + algo_paper
     write_csv(os.path.join(args.out, "scores.csv"), score_rows,
               ["algo", "task", "rr", "method", "runs", "mean", "std", "normalised_mean"])
     write_csv(os.path.join(args.out, "iqm.csv"), iqm_rows, ["algo", "method", "rr", "iqm", "lo", "hi", "runs", "tasks"])
-    with open(os.path.join(args.out, "iqm.md"), "w") as f:
-        f.write("\n".join(t for t in page if t.startswith("## ") and "IQM over" in t))
+    write_text(os.path.join(args.out, "iqm.md"), "\n".join(iqm_texts))
+    if paper_rows:
+        write_csv(os.path.join(args.out, "paper.csv"), paper_rows,
+                  ["table", "task", "method", "rr", "runs", "mean", "lo", "hi", "paper", "verdict"])
+    return page
 
-    # --- collapse: retention after every reset, per run and per method
+
+def per_task_rows(algo, tasks, cols, scores, maps):
+    """The rows of the per-task table (mean over seeds, the best of a row in bold), their scores.csv rows, and
+    each column's normalised scores, one array per task, for the IQM and Mean rows."""
+    rows, csv_rows, normalised = [], [], {}
+    for task in tasks:
+        cells = [scores.get((task, m, rr), []) for rr, m in cols]
+        means = [float(np.mean(c)) if c else math.nan for c in cells]
+        with quiet():
+            top = np.nanmax(means)
+        rows.append([task] + [("–" if not c else f"**{fmt(v)}**" if v == top and len(cols) > 1 else fmt(v))
+                              for v, c in zip(means, cells)])
+        for (rr, m), c, v in zip(cols, cells, means):
+            if not c:
+                continue
+            x = maps[task](np.array(c, dtype=float)) if task in maps else None
+            csv_rows.append({"algo": algo, "task": task, "rr": rr, "method": m, "runs": len(c), "mean": v,
+                             "std": float(np.std(c)), "normalised_mean": math.nan if x is None else float(np.mean(x))})
+            if x is not None:
+                normalised.setdefault((rr, m), []).append(x)
+    return rows, csv_rows, normalised
+
+
+def aggregate_rows(algo, cols, normalised, args):
+    """The IQM and Mean rows under the per-task table, and each column's IQM with its 95% stratified-bootstrap
+    interval (Fig. 2)."""
+    iqm_row, mean_row, iqm_rows = ["IQM"], ["Mean"], []
+    for rr, m in cols:
+        per_task = normalised.get((rr, m), [])
+        point, lo, hi = stratified_bootstrap_ci(per_task, reps=args.reps, seed=args.seed)
+        iqm_row.append(fmt(point, 3))
+        mean_row.append(fmt(float(np.mean(np.concatenate(per_task))), 3) if per_task else "–")
+        if per_task:
+            iqm_rows.append({"algo": algo, "method": m, "rr": rr, "iqm": point, "lo": lo, "hi": hi,
+                             "runs": sum(len(t) for t in per_task), "tasks": len(per_task)})
+    return iqm_row, mean_row, iqm_rows
+
+
+def score_text(algo, header, rows, notes, ylabel, args):
+    score = "last evaluation" if args.last_evals == 1 else f"mean of its last {args.last_evals} evaluations"
+    text = (f"## {algo}: final evaluation return per task\n\nMean over seeds of each run's {score}; the best of each "
+            f"row in bold. IQM and Mean rows: {ylabel.replace('IQM of ', '')}.\n\n" + md_table(header, rows))
+    return text + "\n" + "\n".join(f"- {n}" for n in notes) + "\n" if notes else text
+
+
+def iqm_text(algo, iqm_rows, ylabel, args):
+    rrs = sorted({r["rr"] for r in iqm_rows})
+    labels = sorted({r["method"] for r in iqm_rows}, key=method_order)
+    cell = {(r["method"], r["rr"]): f"{r['iqm']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] ({r['runs']}/{r['tasks']})"
+            for r in iqm_rows}
+    return (f"## {algo}: IQM over runs and tasks (Fig. 2)\n\n{ylabel}; 95% stratified-bootstrap interval "
+            f"({args.reps} resamples); (runs/tasks).\n\n"
+            + md_table(["Method"] + [f"RR {rr_text(rr)}" for rr in rrs],
+                       [[m] + [cell.get((m, rr), "–") for rr in rrs] for m in labels]))
+
+
+def cost_text(algo, safe_runs, header, tasks, cols):
+    """Fig. 6, second row: the cumulative cost of all training episodes at the end of each run."""
+    cost = {}
+    for r in safe_runs:
+        cost.setdefault((r["task"], r["rr"], r["method"]), []).append(float(r["progress"]["cumulative_cost"][-1]))
+    rows = [[t] + [fmt(float(np.mean(cost[t, rr, m]))) if (t, rr, m) in cost else "–" for rr, m in cols]
+            for t in tasks]
+    return (f"## {algo}: cumulative training cost per task (Fig. 6, second row)\n\nMean over seeds of the "
+            "cumulative cost of all training episodes at the end of the run.\n\n" + md_table(header, rows))
+
+
+# --- collapse (Sec. 4.3): retention after every reset, per reset, per run, per task and method, per method
+def collapse_section(runs, randoms, args):
+    best = {t: float(max(np.nanmax(r["evals"]["return_mean"]) for r in rs)) for (t,), rs in group(runs, "task").items()}
     norm_text = ("## Normalisation of the collapse table\n\nReturns are mapped to [0, 1] between a random policy's "
                  "score (0) and the best evaluation return seen for the task in these runs (1), clipped.\n\n"
                  + md_table(["Task", "random score", "source", "best seen"],
                             [[t, fmt(randoms[t][0]), randoms[t][1], fmt(best[t])] for t in sorted(randoms)]))
-    with open(os.path.join(args.out, "normalisation.md"), "w") as f:
-        f.write(norm_text)
+    write_text(os.path.join(args.out, "normalisation.md"), norm_text)
+    reset_rows, run_rows = retention_rows(runs, randoms, best, args)
+    write_csv(os.path.join(args.out, "collapse_resets.csv"), reset_rows,
+              ["dir", "algo", "task", "rr", "method", "seed", "member", "reset_step", "before_step", "before",
+               "before_norm", "after_step", "after_min", "after_norm", "retention"])
+    text = collapse_text(reset_rows, args) + "\n" + norm_text
+    write_text(os.path.join(args.out, "collapse.md"), text)
+    write_text(os.path.join(args.out, "collapse_runs.md"), "## Retention per run\n\n" + md_table(
+        ["Task", "RR", "Method", "seed", "resets", "measurable", "median retention", "lowest", "collapsed", "run"],
+        run_rows))
+    return text
+
+
+def measurable(rows):
+    """The retentions of the resets that have one (finite)."""
+    retention = np.array([row["retention"] for row in rows], dtype=float)
+    return retention[np.isfinite(retention)]
+
+
+def median_text(ok):
+    return fmt(float(np.median(ok)), 2) if len(ok) else "–"
+
+
+def collapsed_text(ok, args):
+    return f"{int((ok < args.collapse_below).sum())}/{len(ok)}"
+
+
+def retention_rows(runs, randoms, best, args):
+    """collapse_resets.csv's rows (one per reset) and collapse_runs.md's (one per run)."""
     reset_rows, run_rows = [], []
     for r in sorted(runs, key=lambda r: (r["algo"], r["task"], r["rr"], method_order(r["method"]), str(r["seed"]))):
         rows = retention_per_reset(r["evals"]["global_step"], r["evals"]["return_mean"], r["resets"],
@@ -691,31 +889,25 @@ def report(args):
         for row, member in zip(rows, r["reset_members"]):
             reset_rows.append({"dir": r["dir"], "algo": r["algo"], "task": r["task"], "rr": r["rr"],
                                "method": r["method"], "seed": r["seed"], "member": int(member), **row})
-        ret = np.array([row["retention"] for row in rows])
-        ok = ret[np.isfinite(ret)]
-        run_rows.append([r["task"], rr_text(r["rr"]), r["method"], r["seed"], len(rows), len(ok),
-                         fmt(float(np.median(ok)), 2) if len(ok) else "–",
-                         fmt(float(ok.min()), 2) if len(ok) else "–",
-                         int((ok < args.collapse_below).sum()), os.path.relpath(r["dir"])])
-    write_csv(os.path.join(args.out, "collapse_resets.csv"), reset_rows,
-              ["dir", "algo", "task", "rr", "method", "seed", "member", "reset_step", "before_step", "before",
-               "before_norm", "after_step", "after_min", "after_norm", "retention"])
-    summary = []
+        ok = measurable(rows)
+        run_rows.append([r["task"], rr_text(r["rr"]), r["method"], r["seed"], len(rows), len(ok), median_text(ok),
+                         fmt(float(ok.min()), 2) if len(ok) else "–", int((ok < args.collapse_below).sum()),
+                         os.path.relpath(r["dir"])])
+    return reset_rows, run_rows
+
+
+def collapse_text(reset_rows, args):
+    overall, summary = [], []
+    for (method,), rows in sorted(group(reset_rows, "method").items(), key=lambda kv: method_order(kv[0][0])):
+        ok = measurable(rows)
+        overall.append([method, len(rows), len(ok), median_text(ok), collapsed_text(ok, args)])
     for (task, rr, method), rows in sorted(group(reset_rows, "task", "rr", "method").items(),
                                            key=lambda kv: (kv[0][0], kv[0][1], method_order(kv[0][2]))):
-        ret = np.array([row["retention"] for row in rows])
-        ok = ret[np.isfinite(ret)]
+        ok = measurable(rows)
         summary.append([task, rr_text(rr), method, len({row["dir"] for row in rows}), len(rows), len(ok),
-                        fmt(float(np.median(ok)), 2) if len(ok) else "–",
-                        f"{int((ok < args.collapse_below).sum())}/{len(ok)}"])
-    overall = []
-    for (method,), rows in sorted(group(reset_rows, "method").items(), key=lambda kv: method_order(kv[0][0])):
-        ok = np.array([row["retention"] for row in rows])
-        ok = ok[np.isfinite(ok)]
-        overall.append([method, len(rows), len(ok), fmt(float(np.median(ok)), 2) if len(ok) else "–",
-                        f"{int((ok < args.collapse_below).sum())}/{len(ok)}"])
+                        median_text(ok), collapsed_text(ok, args)])
     window = f"{args.window} env steps or the next reset, whichever comes first" if args.window else "the next reset"
-    text = ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return after the "
+    return ("## Collapse after resets\n\nRetention of a reset = lowest normalised evaluation return after the "
             f"reset, up to {window}, divided by the last normalised evaluation return at or before it (1 = nothing "
             "lost, 0 = back to random); an evaluation at the step of a reset measures the agent before it (the "
             f"scripts evaluate before the resets of a step). Collapsed = retention below {args.collapse_below:g}. "
@@ -725,38 +917,29 @@ def report(args):
             + md_table(["Method", "resets", "measurable", "median retention", "collapsed"], overall)
             + "\nPer task and replay ratio:\n\n"
             + md_table(["Task", "RR", "Method", "runs", "resets", "measurable", "median retention", "collapsed"],
-                       summary)
-            + "\n" + norm_text)
-    with open(os.path.join(args.out, "collapse.md"), "w") as f:
-        f.write(text)
-    with open(os.path.join(args.out, "collapse_runs.md"), "w") as f:
-        f.write("## Retention per run\n\n" + md_table(
-            ["Task", "RR", "Method", "seed", "resets", "measurable", "median retention", "lowest", "collapsed", "run"],
-            run_rows))
-    page.append(text)
+                       summary))
 
-    # --- learning curves (Fig. 3) and selection probabilities (Fig. 4b)
-    if plt:
-        page.append("## Learning curves\n\nMean over seeds, 95% bootstrap band over seeds, dashed lines at the "
-                    "resets (in the colour of the method).\n")
-        for (task, rr), rs in sorted(group(runs, "task", "rr").items()):
-            by_method = {m: g for (m,), g in sorted(group(rs, "method").items(), key=lambda kv: method_order(kv[0][0]))}
-            name = f"curves_{slug(task)}_rr{rr_text(rr)}.png"
-            plot_curves(plt, os.path.join(args.out, name), task, rr, by_method, args)
-            page.append(f"![{task} RR {rr_text(rr)}]({name})\n")
-        ensembles = [(k, g) for k, g in sorted(group(runs, "task", "rr", "method").items())
-                     if int(g[0]["config"]["num_members"]) > 1 and any("p_select_0" in r["progress"] for r in g)]
-        if ensembles:
-            page.append("## Empirical selection probability (Fig. 4b)\n\nFraction of the policy's steps in which each "
-                        f"member's proposal was taken, in {args.bins} time bins, mean over seeds; dashed lines at that "
-                        "member's resets.\n")
-        for (task, rr, method), rs in ensembles:
-            name = f"p_select_{slug(task)}_rr{rr_text(rr)}_{slug(method)}.png"
-            plot_p_select(plt, os.path.join(args.out, name), task, rr, method, rs, args)
-            page.append(f"![p_select {method} {task}]({name})\n")
-    with open(os.path.join(args.out, "report.md"), "w") as f:
-        f.write("\n".join(page))
-    return args.out
+
+# --- learning curves (Fig. 3) and selection probabilities (Fig. 4b)
+def figure_sections(runs, plt, args):
+    page = ["## Learning curves\n\nMean over seeds, 95% bootstrap band over seeds, dashed lines at the "
+            "resets (in the colour of the method).\n"]
+    for (task, rr), rs in sorted(group(runs, "task", "rr").items()):
+        by_method = {m: g for (m,), g in sorted(group(rs, "method").items(), key=lambda kv: method_order(kv[0][0]))}
+        name = f"curves_{slug(task)}_rr{rr_text(rr)}.png"
+        plot_curves(plt, os.path.join(args.out, name), task, rr, by_method, args)
+        page.append(f"![{task} RR {rr_text(rr)}]({name})\n")
+    ensembles = [(k, g) for k, g in sorted(group(runs, "task", "rr", "method").items())
+                 if int(g[0]["config"]["num_members"]) > 1 and any("p_select_0" in r["progress"] for r in g)]
+    if ensembles:
+        page.append("## Empirical selection probability (Fig. 4b)\n\nFraction of the policy's steps in which each "
+                    f"member's proposal was taken, in {args.bins} time bins, mean over seeds; dashed lines at that "
+                    "member's resets.\n")
+    for (task, rr, method), rs in ensembles:
+        name = f"p_select_{slug(task)}_rr{rr_text(rr)}_{slug(method)}.png"
+        plot_p_select(plt, os.path.join(args.out, name), task, rr, method, rs, args)
+        page.append(f"![p_select {method} {task}]({name})\n")
+    return page
 
 
 def main(argv=None):

@@ -1,5 +1,6 @@
 """report.py: method recognition, retention after resets, IQM and its stratified bootstrap, the tables
-and figures on hand-made run folders and on the logs of a tiny real rde_sac.py run, and bad input."""
+and figures on hand-made run folders and on the logs of a tiny real rde_sac.py run, the paper's Tables 10 and 11
+beside runs that cover their cells, and bad input."""
 import csv
 import json
 import math
@@ -375,6 +376,107 @@ def test_random_scores_table_is_used(hand_made, tmp_path):
     out = tmp_path / "out"
     REP.main([str(hand_made), "--out", str(out), "--no-figures", "--reps", "50", "--random-scores", str(table)])
     assert "| task-a | -300.0 | --random-scores | 300.0 |" in (out / "normalisation.md").read_text()
+
+
+# ----------------------------------------------------------------------------- the paper's Tables 10 and 11
+PAPER = {(r["env_id"], r["method"], float(r["replay_ratio"])): r for r in read_csv(REP.PAPER_SCORES) if r["env_id"]}
+METHODS = {"DQN": {"num_members": 1, "reset_interval": 0}, "SR+DQN": SR, "RDE+DQN": RDE}
+
+
+def write_paper_cell(root, env_id, method, rr, finals, total):
+    """Runs of one cell of the paper's tables, one per final evaluation, evaluated once halfway and at the end."""
+    for seed, final in enumerate(finals, start=1):
+        write_run(root / env_id.replace("/", "_") / f"{method}_rr{rr:g}" / f"s{seed}",
+                  {"env": env_id, "env_id": env_id, "seed": seed, "replay_ratio": rr, "total_timesteps": total,
+                   **DQN_KEYS, **METHODS[method]}, [(total // 2, 0.0), (total, final)])
+
+
+def paper_comparison(root, tmp_path):
+    out = tmp_path / "out"
+    REP.main([str(root), "--out", str(out), "--no-figures", "--reps", "400"])
+    return {(r["task"], r["method"], float(r["rr"])): r for r in read_csv(out / "paper.csv")}, out
+
+
+@pytest.mark.parametrize("shift, verdict", [(0.0, "inside"), (0.5, "outside")])
+def test_runs_at_the_papers_scores_are_inside_table_11_and_shifted_runs_are_flagged(tmp_path, shift, verdict):
+    """Every cell of Table 11: two seeds at the paper's number -+ 0.01, so their mean is the paper's, or shifted."""
+    cells = {key: cell for key, cell in PAPER.items() if cell["table"] == "11"}
+    for (env_id, method, rr), cell in cells.items():
+        value = float(cell["score"]) + shift
+        write_paper_cell(tmp_path / "runs", env_id, method, rr, [value - 0.01, value + 0.01], 1_000_000)
+    rows, out = paper_comparison(tmp_path / "runs", tmp_path)
+    assert len(rows) == 45 and {r["verdict"] for r in rows.values()} == {verdict}
+    for cell in cells.values():
+        row = rows[cell["task"], cell["method"], float(cell["replay_ratio"])]
+        assert row["paper"] == cell["score"] and row["runs"] == "2"
+        assert float(row["mean"]) == pytest.approx(float(cell["score"]) + shift)
+        assert float(row["lo"]) == pytest.approx(float(cell["score"]) + shift - 0.01)  # 2 seeds: the two ends
+    table = (out / "scores_DQN.md").read_text()
+    assert "### Beside the paper's Table 11 (MiniGrid)" in table
+    line = "| 11 | FourRooms | RDE+DQN | 1 | 2 | " + ("0.159 [0.149, 0.169] | 0.159 | inside |" if not shift else
+                                                  "0.659 [0.649, 0.669] | 0.159 | **outside** |")
+    assert line in table.splitlines()
+
+
+def test_runs_shorter_than_the_protocol_are_labelled_and_never_compared(tmp_path):
+    pong, alien, boxing = "ALE/Pong-v5", "ALE/Alien-v5", "ALE/Boxing-v5"
+    write_paper_cell(tmp_path / "runs", pong, "DQN", 1.0, [-20.7, -20.7], 50_000)  # the paper's score, half as long
+    write_paper_cell(tmp_path / "runs", alien, "SR+DQN", 2.0, [506.4], 100_000)  # one run: no interval
+    write_paper_cell(tmp_path / "runs", boxing, "RDE+DQN", 4.0, [1.0, 3.0], 100_000)
+    write_paper_cell(tmp_path / "more", boxing, "RDE+DQN", 4.0, [50.0], 60_000)  # shorter, beside full ones
+    for game in (alien, boxing):
+        write_paper_cell(tmp_path / "base", game, "DQN", 1.0, [100.0, 100.0], 100_000)
+    rows, out = paper_comparison(tmp_path, tmp_path)
+    assert rows["Pong", "DQN", 1.0]["verdict"] == ("shorter than the paper's protocol (100000 env steps): "
+                                                   "not compared") and rows["Pong", "DQN", 1.0]["mean"] == "nan"
+    assert rows["Alien", "SR+DQN", 2.0]["verdict"] == "one run: no interval, not compared"
+    boxing_row = rows["Boxing", "RDE+DQN", 4.0]
+    assert float(boxing_row["mean"]) == 2.0 and boxing_row["runs"] == "3"  # 50.0 is not averaged in
+    assert boxing_row["verdict"] == "inside; 1 run(s) of another length than 100000 env steps left out"
+    table = (out / "scores_DQN.md").read_text()
+    assert "| 10 | Pong | DQN | 1 | 2 | – | -20.7 | shorter than the paper's protocol" in table
+    assert rows["IQM", "DQN", 1.0]["verdict"] == "2 of 26 games: not compared"  # Alien and Boxing at full length
+    assert rows["IQM", "RDE+DQN", 4.0]["verdict"] == "1 of 26 games: not compared"
+
+
+def test_the_iqm_and_mean_rows_are_of_final_scores_divided_by_dqn_at_rr_1_per_game(tmp_path):
+    """All 26 games: DQN at RR 1 at the paper's score x 0.9 and x 1.1, RDE+DQN at RR 1 at the paper's IQM of RDE+DQN
+    times those, so that its IQM is the paper's IQM and its Mean (0.987) is not the paper's Mean (1.092)."""
+    aggregates = [r for r in read_csv(REP.PAPER_SCORES) if r["task"] in ("IQM", "Mean")]
+    target = {(r["task"], r["method"], float(r["replay_ratio"])): float(r["score"]) for r in aggregates}
+    for (env_id, method, rr), cell in PAPER.items():
+        if cell["table"] == "10" and (method, rr) == ("DQN", 1.0):
+            base = float(cell["score"])
+            write_paper_cell(tmp_path / "runs", env_id, "DQN", 1.0, [0.9 * base, 1.1 * base], 100_000)
+            ratio = target["IQM", "RDE+DQN", 1.0]
+            write_paper_cell(tmp_path / "runs", env_id, "RDE+DQN", 1.0, [0.9 * ratio * base, 1.1 * ratio * base],
+                             100_000)
+    rows, out = paper_comparison(tmp_path / "runs", tmp_path)
+    assert {k: rows[k]["verdict"] for k in rows if k[0] in ("IQM", "Mean")} == {
+        ("IQM", "DQN", 1.0): "inside", ("Mean", "DQN", 1.0): "inside",
+        ("IQM", "RDE+DQN", 1.0): "inside", ("Mean", "RDE+DQN", 1.0): "outside"}
+    assert float(rows["IQM", "RDE+DQN", 1.0]["mean"]) == pytest.approx(target["IQM", "RDE+DQN", 1.0])
+    assert rows["IQM", "RDE+DQN", 1.0]["runs"] == "52"
+    assert all(rows[k]["verdict"] == "inside" for k in rows if k[0] not in ("IQM", "Mean") and k[1] == "DQN")
+    # Pong's base is negative: a plain ratio all the same, as the paper's rows are (tests/test_paper_scores.py)
+    final = {("ALE/Pong-v5", "RDE+DQN", 1.0): [-10.0], ("ALE/Pong-v5", "DQN", 1.0): [-30.0, -10.0]}
+    assert REP.normalised_by_dqn_at_rr1(final, ["ALE/Pong-v5"], "RDE+DQN", 1.0)[0].tolist() == [0.5]
+
+
+def test_without_paper_scores_csv_there_is_nothing_to_compare(tmp_path, monkeypatch):
+    write_paper_cell(tmp_path / "runs", "ALE/Pong-v5", "DQN", 1.0, [-20.0, -21.0], 100_000)
+    monkeypatch.setattr(REP, "PAPER_SCORES", str(tmp_path / "nowhere.csv"))  # report.py copied without paper/
+    out = tmp_path / "out"
+    REP.main([str(tmp_path / "runs"), "--out", str(out), "--no-figures", "--reps", "50"])
+    assert not (out / "paper.csv").exists() and "Beside the paper" not in (out / "report.md").read_text()
+
+
+def test_runs_off_the_papers_tables_meet_no_paper_number(hand_made, tmp_path):
+    out = tmp_path / "out"  # SAC (DMC has no table in the paper), N=4 and other tasks: nothing to compare
+    write_run(hand_made / "n4", {"env": "Pong", "env_id": "ALE/Pong-v5", **DQN_KEYS, **RDE, "num_members": 4,
+                                 "total_timesteps": 100_000}, [(100_000, -20.0)])
+    REP.main([str(hand_made), "--out", str(out), "--no-figures", "--reps", "50"])
+    assert not (out / "paper.csv").exists()
 
 
 # ----------------------------------------------------------------------------- bad input
