@@ -12,7 +12,10 @@ script as --log-dir, so that a sweep started again skips what is complete and re
 Arguments after `--` are passed on to every run's script.
 """
 import argparse
+import fcntl
+import importlib
 import json
+import math
 import os
 import shlex
 import subprocess
@@ -22,6 +25,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)  # the scripts, whose arguments() say what a command's settings are (changed_settings)
 
 # The suites of the paper: script, tasks and replay ratios.
 SUITES = {
@@ -181,9 +185,12 @@ def run_state(folder):
     """'complete' when evals.csv has a row at global_step == total_timesteps (from config.json): the
     scripts always evaluate at their last step, so only a run that finished has it. 'resumable' when the
     folder exists without that row but holds a checkpoint (the scripts' --resume continues it),
-    'interrupted' when it has none (killed, failed, or still running), 'absent' when it does not exist."""
+    'interrupted' when it has none (killed or failed), 'running' while a run holds the folder's lock (the
+    scripts lock their folder for as long as they run), 'absent' when it does not exist."""
     if not os.path.exists(folder):
         return "absent"
+    if in_use(folder):
+        return "running"
     unfinished = "resumable" if os.path.exists(os.path.join(folder, "checkpoint.pt")) else "interrupted"
     try:
         with open(os.path.join(folder, "config.json")) as f:
@@ -195,6 +202,48 @@ def run_state(folder):
         return "complete" if any(s and float(s) == total for s in steps) else unfinished
     except (OSError, ValueError, KeyError, IndexError):
         return unfinished
+
+
+def in_use(folder):
+    """Whether a live process holds the run folder's lock (taken by the scripts' claim_run_dir)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
+# What may differ between a run's config.json and the command without changing the run: where it logs and shows.
+NOT_SETTINGS = {"log_dir", "progress_bar", "cuda", "overwrite", "resume", "tensorboard", "threads"}
+
+
+def changed_settings(folder, argv):
+    """[(setting, in the run's config.json, in the command)] for every setting the command `argv` would run with
+    otherwise than the run in `folder` did, as the script's own arguments() parses the command (the suites'
+    scripts, beside this file); settings the script leaves to the task (None), and those older than the run's
+    config.json, are not compared."""
+    script = os.path.abspath(argv[1])
+    if os.path.dirname(script) != HERE:
+        return []
+    try:
+        with open(os.path.join(folder, "config.json")) as f:
+            config = json.load(f)
+        wanted = vars(importlib.import_module(os.path.basename(script)[:-3]).arguments().parse_args(argv[2:]))
+    except (OSError, ValueError, SystemExit):
+        return []  # a run killed before its config.json; a command the script refuses (the run will say why)
+
+    def same(a, b):
+        if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+            return math.isclose(a, b, rel_tol=1e-9)
+        return a == b
+    return [(k, config.get(k), v) for k, v in wanted.items()
+            if k not in NOT_SETTINGS and k in config and v is not None and not same(config[k], v)]
 
 
 def resume_argv(folder, argv):
@@ -227,9 +276,18 @@ def run_local(runs, workers):
     """Skip complete runs, resume those with a checkpoint, move other interrupted ones aside and rerun them,
     start the rest, K at a time. Each run's stdout and stderr go to <run folder>/sweep.log (appended on a
     resume). Returns the number of failed runs."""
-    todo = []
+    todo, running = [], []
     for folder, argv in runs:
         state = run_state(folder)
+        if state == "running":
+            print(f"still running in another process (an earlier sweep's?), left alone: {folder}", flush=True)
+            running.append(folder)
+            continue
+        changed = changed_settings(folder, argv) if state in ("complete", "resumable") else []
+        if changed:
+            print(f"run of other settings ({', '.join(f'{k} {a} -> {b}' for k, a, b in changed)}), moved aside to "
+                  f"{move_aside(folder)}; rerunning: {folder}", flush=True)
+            state = "absent"
         if state == "complete":
             print(f"skip (complete): {folder}", flush=True)
             continue
@@ -239,7 +297,8 @@ def run_local(runs, workers):
         if state == "interrupted":
             print(f"interrupted, moved aside to {move_aside(folder)}; rerunning: {folder}", flush=True)
         todo.append((folder, argv))
-    print(f"{len(runs)} runs: {len(runs) - len(todo)} complete, {len(todo)} to run, {workers} at a time", flush=True)
+    print(f"{len(runs)} runs: {len(runs) - len(todo) - len(running)} complete, {len(running)} running elsewhere, "
+          f"{len(todo)} to run, {workers} at a time", flush=True)
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))  # no oversubscription
     lock, done, failed = threading.Lock(), [0], []
@@ -266,7 +325,10 @@ def run_local(runs, workers):
         list(pool.map(one, todo))
     if failed:
         print(f"{len(failed)} of {len(todo)} runs FAILED: {', '.join(failed)}", file=sys.stderr, flush=True)
-    return len(failed)
+    if running:
+        print(f"{len(running)} runs still running elsewhere were left alone: {', '.join(running)}", file=sys.stderr,
+              flush=True)
+    return len(failed) + len(running)
 
 
 def slurm_script(args, runs, python):

@@ -5,6 +5,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -137,7 +138,7 @@ TINY = ["--hidden-size", "16", "--batch-size", "32", "--learning-starts", "100",
 def test_resume_skips_the_complete_run_and_reruns_the_interrupted_one_after_moving_it_aside(tmp_path, capsys):
     root = tmp_path / "runs"
     done, cut = root / "dmc/Pendulum-v1/SAC_rr1/seed1", root / "dmc/Pendulum-v1/SAC_rr1/seed2"
-    write_run(done, 300, [150, 300])
+    write_run(done, 200, [100, 200])
     write_run(cut, 300, [150])
     before = (done / "evals.csv").read_text()
     SW.main(["--suite", "dmc", "--envs", "Pendulum-v1", "--methods", "X", "--replay-ratios", "1", "--seeds", "1", "2",
@@ -149,6 +150,53 @@ def test_resume_skips_the_complete_run_and_reruns_the_interrupted_one_after_movi
     assert [e["global_step"] for e in read_csv(f"{cut}.interrupted-1/evals.csv")] == ["150"]  # kept, not deleted
     assert SW.run_state(str(cut)) == "complete" and (cut / "sweep.log").exists()
     assert json.load(open(cut / "config.json"))["total_timesteps"] == 200
+
+
+def test_a_finished_run_of_other_settings_is_moved_aside_and_run_again_never_skipped(tmp_path, capsys):
+    root = tmp_path / "runs"
+    argv = ["--suite", "dmc", "--envs", "Pendulum-v1", "--methods", "X", "--replay-ratios", "1", "--seeds", "1",
+            "--root", str(root), "--run", "--", *TINY]
+    SW.main(argv)
+    folder = root / "dmc/Pendulum-v1/SAC_rr1/seed1"
+    assert SW.run_state(str(folder)) == "complete"
+    capsys.readouterr()
+    SW.main(argv)  # the same settings: skipped
+    assert f"skip (complete): {folder}" in capsys.readouterr().out
+    SW.main(argv[:-len(TINY)] + [*TINY[:-4], "--total-timesteps", "300", "--eval-interval", "300", "--hidden-size",
+                                 "8"])
+    out = capsys.readouterr().out
+    assert "skip (complete)" not in out
+    assert (f"run of other settings (total_timesteps 200 -> 300, hidden_size 16 -> 8, eval_interval 200 -> 300), "
+            f"moved aside to {folder}.interrupted-1; rerunning: {folder}") in out
+    assert json.load(open(f"{folder}.interrupted-1/config.json"))["total_timesteps"] == 200  # kept
+    config = json.load(open(folder / "config.json"))
+    assert (config["total_timesteps"], config["hidden_size"]) == (300, 8) and SW.run_state(str(folder)) == "complete"
+
+
+def test_a_run_still_going_is_left_alone_by_a_restarted_sweep(tmp_path, capsys):
+    """The sweep killed alone leaves its child writing: a sweep started again must neither resume nor move aside
+    the folder that child holds (its lock says so), and says so; the sweep fails until that run is over."""
+    root = tmp_path / "runs"
+    folder = root / "dmc/Pendulum-v1/SAC_rr1/seed1"
+    child = subprocess.Popen([sys.executable, os.path.join(ROOT, "rde_sac.py"), "--env", "Pendulum-v1", *TINY[:-4],
+                              "--total-timesteps", "100000", "--eval-interval", "100000", "--num-members", "1",
+                              "--reset-interval", "0", "--seed", "1", "--log-dir", str(folder), "--no-progress-bar"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while not (folder / "progress.csv").exists() and child.poll() is None:
+            time.sleep(0.05)
+        assert SW.run_state(str(folder)) == "running"
+        with pytest.raises(SystemExit):
+            SW.main(["--suite", "dmc", "--envs", "Pendulum-v1", "--methods", "X", "--replay-ratios", "1", "--seeds",
+                     "1", "--root", str(root), "--run", "--", *TINY])
+        captured = capsys.readouterr()
+        assert f"still running in another process (an earlier sweep's?), left alone: {folder}" in captured.out
+        assert "1 runs still running elsewhere were left alone" in captured.err
+        assert not os.path.exists(f"{folder}.interrupted-1") and child.poll() is None
+    finally:
+        child.kill()
+        child.wait()
+    assert SW.run_state(str(folder)) == "interrupted"  # its lock died with it
 
 
 def test_an_interrupted_run_with_a_checkpoint_is_resumed_in_place(tmp_path, capsys):
