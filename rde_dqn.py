@@ -13,6 +13,8 @@ longest ago and one is sampled by Eq. 2 (Sec. 3.2). Algorithm 1 is the training 
 import argparse
 import csv
 import difflib
+import fcntl
+import importlib
 import json
 import math
 import os
@@ -20,6 +22,7 @@ import random
 import sys
 import time
 from fractions import Fraction
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -27,314 +30,104 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def usage_error(message):
-    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
-    Parser(prog=os.path.basename(__file__)).error(message)
-
-
-def integer(text):
-    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
-    if not value.is_integer():
-        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
-    return int(value)
-
-
-def ratio(text):
-    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
-    try:
-        return float(Fraction(text))
-    except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
-
-
-# The 26 games of Atari-100k, with the per-game reset interval (Table 6) and reset depth (Table 7).
-ATARI_100K = ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone", "Boxing", "Breakout",
-              "ChopperCommand", "CrazyClimber", "DemonAttack", "Freeway", "Frostbite", "Gopher", "Hero", "Jamesbond",
-              "Kangaroo", "Krull", "KungFuMaster", "MsPacman", "Pong", "PrivateEye", "Qbert", "RoadRunner", "Seaquest",
-              "UpNDown"]
-RESET_INTERVAL_40K = {"Assault", "Asterix", "BattleZone", "Boxing", "CrazyClimber", "Freeway", "Frostbite", "Krull",
-                      "MsPacman", "Qbert", "Seaquest", "UpNDown"}  # Table 6; the other 14 games: 8e4
-RESET_LAST_2 = {"Amidar", "Asterix", "BankHeist", "Freeway", "Frostbite", "Gopher", "Hero", "Kangaroo", "Pong"}
-# The five MiniGrid tasks of Table 8 (App. B.3 lists SimpleCrossingS9N1 twice; the fifth is LavaGapS7).
-MINIGRID_TASKS = ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "MiniGrid-SimpleCrossingS9N1-v0",
-                  "MiniGrid-FourRooms-v0", "MiniGrid-LavaGapS7-v0"]
-NUM_LAYERS = 5  # both Q-networks: Nature CNN (3 conv + 2 linear) for Atari, 5-layer MLP otherwise (Sec. 4.1)
-DEFAULTS = {  # per family, for every flag the user did not give (docs/rde_dqn.md: where the paper is silent)
-    # Table 7; not in the paper: end_e 0.01 (DrQ-epsilon's, Atari-100k), eval_interval
-    "atari": dict(total_timesteps=100_000, learning_starts=10_000, batch_size=32, buffer_size=100_000, lr=1e-4,
-                  optimizer="adam", hidden_size=512, tau=0.005, target_update_interval=1, start_e=1.0, end_e=0.01,
-                  exploration_steps=10_000, eval_interval=25_000, checkpoint_interval=25_000, reward_scale=1.0),
-    # Table 8 and App. B.3 (R_1 = 10: MiniGrid's reward x 10); not in the paper: learning_starts, hidden_size,
-    # reset_depth (Sec. 4.3's reset-all), eval_interval
-    "minigrid": dict(total_timesteps=1_000_000, learning_starts=10_000, batch_size=256, buffer_size=500_000, lr=1e-4,
-                     optimizer="rmsprop", hidden_size=256, tau=1.0, target_update_interval=1000, start_e=0.9,
-                     end_e=0.05, exploration_steps=100_000, eval_interval=10_000, reset_depth="all",
-                     checkpoint_interval=100_000, reward_scale=10.0),
-    # not the paper's: quick runs on classic control (CartPole-v1)
-    "classic": dict(total_timesteps=50_000, learning_starts=1000, batch_size=128, buffer_size=50_000, lr=2.5e-4,
-                    optimizer="adam", hidden_size=64, tau=1.0, target_update_interval=500, start_e=1.0, end_e=0.05,
-                    exploration_steps=10_000, eval_interval=5000, reset_interval=20_000, reset_depth="all",
-                    checkpoint_interval=100_000, reward_scale=1.0),
+# The defaults that differ by task family: (Atari-100k: Table 7, MiniGrid: Table 8, classic control: ours, for quick
+# runs). A flag left unset (None) takes its family's; * marks what the paper does not give (docs/rde_dqn.md).
+FAMILIES = ("atari", "minigrid", "classic")
+PER_TASK = {
+    "total_timesteps": (100_000, 1_000_000, 50_000),
+    "learning_starts": (10_000, 10_000, 1000),  # MiniGrid*: Atari's
+    "batch_size": (32, 256, 128),
+    "buffer_size": (100_000, 500_000, 50_000),
+    "lr": (1e-4, 1e-4, 2.5e-4),
+    "optimizer": ("adam", "rmsprop", "adam"),
+    "hidden_size": (512, 256, 64),  # MiniGrid*: Sec. 4.1 says "5 layers MLPs" only
+    "tau": (0.005, 1.0, 1.0),
+    "target_update_interval": (1, 1000, 500),
+    "start_e": (1.0, 0.9, 1.0),
+    "end_e": (0.01, 0.05, 0.05),  # Atari*: DrQ(epsilon)'s
+    "exploration_steps": (10_000, 100_000, 10_000),
+    "reward_scale": (1.0, 10.0, 1.0),  # App. B.3: MiniGrid's R_1 = 10
+    "reset_interval": (80_000, 200_000, 20_000),  # Atari: Table 6 by game, below; MiniGrid: Table 8 by task
+    "reset_depth": (1, "all", "all"),  # Atari: Table 7 by game, below; MiniGrid*: Sec. 4.3's reset-all
+    "eval_interval": (25_000, 10_000, 5000),  # *
+    "checkpoint_interval": (25_000, 100_000, 100_000),  # *: a quarter of Atari's 100k-step run
 }
+# Per game: Table 6's reset interval 4e4 (the other games 8e4) and Table 7's reset depth 2 (the other games 1).
+RESET_INTERVAL_40K = {"Assault", "Asterix", "BattleZone", "Boxing", "CrazyClimber", "Freeway", "Frostbite", "Krull",
+                      "MsPacman", "Qbert", "Seaquest", "UpNDown"}
+RESET_LAST_2 = {"Amidar", "Asterix", "BankHeist", "Freeway", "Frostbite", "Gopher", "Hero", "Kangaroo", "Pong"}
 
 
-def parse_args(argv=None):
+def per_task(name):
+    return "; None: " + ", ".join(f"{family} {value}" for family, value in zip(FAMILIES, PER_TASK[name]))
+
+
+def arguments():
+    """Every flag with its default, a None one its task family's (PER_TASK); parse_args fills and checks them."""
     p = Parser(prog="rde_dqn.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-
-    def per_task(name):  # the help text of a flag whose default is picked from --env
-        return "; per task: " + ", ".join(f"{family} {DEFAULTS[family][name]}" for family in DEFAULTS)
-    g = p.add_argument_group("experiment")
-    g.add_argument("--env", "--env-id", dest="env", default="MiniGrid-FourRooms-v0",
-                   help="Atari-100k game (Pong, MsPacman, ...) or ALE id; "
-                   "MiniGrid task (Table 8) or id; or a gymnasium id with discrete actions (CartPole-v1)")
-    g.add_argument("--exp-name", default="rde_dqn", help="name used in the default run folder")
-    g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
-    g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
-    g.add_argument("--torch-deterministic", action=argparse.BooleanOptionalAction, default=True,
-                   help="set torch.backends.cudnn.deterministic")
-    g.add_argument("--total-timesteps", type=integer, help="environment steps" + per_task("total_timesteps"))
-    g = p.add_argument_group("DQN (per-task defaults: Table 7 for Atari-100k, Table 8 for MiniGrid)")
-    g.add_argument("--learning-starts", type=integer,
-                   help="initial steps of random actions" + per_task("learning_starts"))
-    g.add_argument("--batch-size", type=integer, help="minibatch size" + per_task("batch_size"))
-    g.add_argument("--buffer-size", type=integer, help="replay buffer capacity" + per_task("buffer_size"))
-    g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=float, help="target update weight, 1 = hard copy" + per_task("tau"))
-    g.add_argument("--target-update-interval", type=integer,
-                   help="environment steps between target updates" + per_task("target_update_interval"))
-    g.add_argument("--lr", type=float, help="learning rate" + per_task("lr"))
-    g.add_argument("--optimizer", choices=["adam", "rmsprop"], help="optimizer" + per_task("optimizer"))
-    g.add_argument("--max-grad-norm", type=float, default=10.0, help="clip each member's gradient norm (Table 7)")
-    g.add_argument("--reward-scale", type=float, help="factor on the reward the learner sees (returns are logged "
-                   "unscaled)" + per_task("reward_scale") + " (App. B.3: R_1 = 10)")
-    g.add_argument("--hidden-size", type=integer, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
-    g.add_argument("--start-e", type=float, help="initial epsilon" + per_task("start_e"))
-    g.add_argument("--end-e", type=float, help="final epsilon" + per_task("end_e"))
-    g.add_argument("--exploration-steps", type=integer, help="env steps of linear epsilon decay, from step 0"
-                   + per_task("exploration_steps"))
-    g = p.add_argument_group("RDE (defaults: Tables 6-8)")
-    g.add_argument("--num-members", type=integer, default=2, help="ensemble size N (1 = DQN or SR+DQN)")
-    g.add_argument("--replay-ratio", type=ratio, default=1.0,
-                   help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g.add_argument("--reset-interval", type=integer, help="T_reset in gradient steps of one member; resets are "
-                   "T_reset/(N*RR) env steps apart; 0 = never; per task: Atari 4e4 or 8e4 by game (Table 6), "
-                   "MiniGrid 1e5 (FourRooms, SimpleCrossing) or 2e5 (Table 8), classic 2e4")
-    g.add_argument("--reset-depth", help="final layers to re-draw, or 'all'; per task: "
-                   "Atari 2 or 1 by game (Table 7), MiniGrid all, classic all")
-    g.add_argument("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
-    g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-interval", type=integer, help="env steps between evaluations" + per_task("eval_interval"))
-    g.add_argument("--eval-episodes", type=integer, default=10, help="episodes (whole games on Atari) per evaluation")
-    g.add_argument("--eval-epsilon", type=float, default=0.001, help="epsilon of the evaluated composite agent")
-    g.add_argument("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
-    g.add_argument("--overwrite", action="store_true",
-                   help="replace the logs of another run in --log-dir (without it such a folder is refused)")
-    g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False,
-                   help="also write TensorBoard scalars (needs: pip install tensorboard)")
-    g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
-    g.add_argument("--save-model", action=argparse.BooleanOptionalAction, default=False,
-                   help="write the final weights to <log-dir>/model.pt")
-    g = p.add_argument_group("checkpoints")
-    g.add_argument("--checkpoint-interval", type=integer, default=None,
-                   help="env steps between checkpoints, each written at the next episode end (whole game on Atari); "
-                        "0 = none; None: 25000 on Atari (a quarter of the 100k run), else 100000")
-    g.add_argument("--checkpoint-buffer", choices=["yes", "no"], default="yes",
-                   help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, "
-                        "which changes the algorithm)")
-    g.add_argument("--resume", metavar="RUN_DIR", default=None,
-                   help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and "
-                        "--progress-bar may differ)")
-    args = p.parse_args(argv)
-    if args.resume:
-        try:
-            with open(os.path.join(args.resume, "config.json")) as f:
-                config = json.load(f)
-        except (OSError, ValueError) as e:
-            p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
-        if config.get("script") != "rde_dqn":
-            p.error(f"--resume {args.resume}: not a run of rde_dqn.py")
-        config.pop("device", None)
-        # flags newer than the run take their defaults
-        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
-                                     "progress_bar": args.progress_bar})
-
-    args.env_id, args.family = resolve_env(args.env, p.error)
-    game = args.env_id[len("ALE/"):].rsplit("-", 1)[0] if args.family == "atari" else None
-    defaults = {**DEFAULTS[args.family]}
-    if args.family == "atari":
-        defaults.update(reset_interval=40_000 if game in RESET_INTERVAL_40K else 80_000,
-                        reset_depth=2 if game in RESET_LAST_2 else 1)
-    elif args.family == "minigrid":
-        hard = "FourRooms" in args.env_id or "SimpleCrossing" in args.env_id
-        defaults["reset_interval"] = 100_000 if hard else 200_000
-    for name, value in defaults.items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-
-    positive = ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
-                "eval_episodes", "target_update_interval", "exploration_steps"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.replay_ratio > 0:
-        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
-        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
-    depth = str(args.reset_depth)
-    if depth != "all" and not (depth.isdigit() and 1 <= int(depth) <= NUM_LAYERS):
-        p.error(f"--reset-depth must be a number of layers (1-{NUM_LAYERS}) or 'all', got '{depth}'")
-    args.reset_depth = depth if depth == "all" else int(depth)
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.lr > 0 and args.max_grad_norm > 0
-            and args.reward_scale > 0):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1, --lr > 0, --max-grad-norm > 0 and --reward-scale > 0")
-    if not all(0 <= e <= 1 for e in (args.start_e, args.end_e, args.eval_epsilon)):
-        p.error("--start-e, --end-e and --eval-epsilon must lie in [0, 1]")
-    args.script = "rde_dqn"
-    args.method = method_name("DQN", args.num_members, args.reset_interval)
-    if args.tensorboard:
-        try:
-            import torch.utils.tensorboard  # noqa: F401
-        except ImportError:
-            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
-    return args
-
-
-def method_name(base, num_members, reset_interval):
-    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
-    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
-    if num_members == 1:
-        return f"SR+{base}" if reset_interval > 0 else base
-    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+    on_off = argparse.BooleanOptionalAction
+    g = p.add_argument_group("experiment").add_argument
+    g("--env", "--env-id", dest="env", default="MiniGrid-FourRooms-v0", help="Atari-100k game (Pong, MsPacman, ...) "
+      "or ALE id; MiniGrid task (Table 8) or id; or a gymnasium id with discrete actions (CartPole-v1)")
+    g("--exp-name", default="rde_dqn", help="name used in the default run folder")
+    g("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
+    g("--cuda", action=on_off, default=True, help="use CUDA if available")
+    g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
+    g("--total-timesteps", type=integer, default=None, help="environment steps" + per_task("total_timesteps"))
+    g = p.add_argument_group("DQN (defaults: Table 7 for Atari-100k, Table 8 for MiniGrid)").add_argument
+    g("--learning-starts", type=integer, default=None, help="initial random steps" + per_task("learning_starts"))
+    g("--batch-size", type=integer, default=None, help="minibatch size" + per_task("batch_size"))
+    g("--buffer-size", type=integer, default=None, help="replay buffer capacity" + per_task("buffer_size"))
+    g("--gamma", type=float, default=0.99, help="discount factor")
+    g("--tau", type=float, default=None, help="target update weight, 1 = hard copy" + per_task("tau"))
+    g("--target-update-interval", type=integer, default=None,
+      help="env steps between target updates" + per_task("target_update_interval"))
+    g("--lr", type=float, default=None, help="learning rate" + per_task("lr"))
+    g("--optimizer", choices=["adam", "rmsprop"], default=None, help="optimizer" + per_task("optimizer"))
+    g("--max-grad-norm", type=float, default=10.0, help="clip each member's gradient norm (Table 7)")
+    g("--reward-scale", type=float, default=None,
+      help="factor on the reward the learner sees (returns are logged unscaled)" + per_task("reward_scale"))
+    g("--hidden-size", type=integer, default=None, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
+    g("--start-e", type=float, default=None, help="initial epsilon" + per_task("start_e"))
+    g("--end-e", type=float, default=None, help="final epsilon" + per_task("end_e"))
+    g("--exploration-steps", type=integer, default=None,
+      help="env steps of linear epsilon decay, from step 0" + per_task("exploration_steps"))
+    g = p.add_argument_group("RDE (defaults: Tables 6-8)").add_argument
+    g("--num-members", type=integer, default=2, help="ensemble size N (1 = DQN or SR+DQN)")
+    g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=integer, default=None, help="T_reset in gradient steps of one member; resets are "
+      "T_reset/(N*RR) env steps apart; 0 = never" + per_task("reset_interval") + "; 4e4 for the 12 games of Table 6's "
+      "first row (MsPacman, ...), 1e5 for FourRooms and SimpleCrossing (Table 8)")
+    g("--reset-depth", default=None, help="final layers to re-draw (1-5), or 'all'" + per_task("reset_depth")
+      + "; 2 for the 9 games of Table 7 (Pong, ...)")
+    g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
+    g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
+    g("--eval-interval", type=integer, default=None, help="env steps between evaluations" + per_task("eval_interval"))
+    g("--eval-episodes", type=integer, default=10, help="episodes (whole games on Atari) per evaluation")
+    g("--eval-epsilon", type=float, default=0.001, help="epsilon of the evaluated composite agent")
+    g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
+    g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
+    g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
+    g("--progress-bar", action=on_off, default=True, help="show a progress bar")
+    g("--threads", type=integer, default=0, help="torch's CPU threads; 0: as many as the cores other processes "
+      "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
+    g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
+    g("--checkpoint-interval", type=integer, default=None, help="env steps between checkpoints, each written at the "
+      "next episode end (a whole game on Atari); 0 = none" + per_task("checkpoint_interval"))
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="keep the replay buffer in checkpoints "
+      "('no': a resumed run refills an empty buffer, which changes the algorithm)")
+    g("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR from its checkpoint with its "
+      "config.json (only --cuda and --progress-bar may differ)")
+    return p
 
 
 # ---------------------------------------------------------------------------------------------
-# Environments: Atari-100k games and MiniGrid tasks by the paper's names, or any gymnasium id.
-# ---------------------------------------------------------------------------------------------
-def resolve_env(name, error):
-    """(gymnasium id, family) of an Atari-100k game (any case, e.g. 'pong', 'Ms Pacman') or any registered ALE
-    id, a MiniGrid task (its id or short name, e.g. 'FourRooms') or any gymnasium id with discrete actions
-    ('classic'). Every ALE id (BreakoutNoFrameskip-v4, ALE/Breakout-v5, ...) names a game; its variants differ
-    only in frame skip and sticky actions, which the Atari-100k protocol of make_env sets itself, so each
-    maps to the game's ALE/<Game>-v5 run under that protocol."""
-    key = name.lower().replace(" ", "").replace("_", "")
-    games = {g.lower(): g for g in ATARI_100K}
-    tasks = {**{t.lower(): t for t in MINIGRID_TASKS}, **{t[9:-3].lower(): t for t in MINIGRID_TASKS}}  # FourRooms
-    if key in games:
-        return f"ALE/{games[key]}-v5", "atari"
-    if key in tasks:
-        return tasks[key], "minigrid"
-    try:
-        import ale_py
-        gym.register_envs(ale_py)
-    except ImportError:  # without ale-py no ALE id is registered
-        pass
-    try:
-        import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
-    except ImportError:
-        pass
-    spec = gym.registry.get(name)
-    if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
-        v5 = {gym.registry[i].kwargs["game"]: i for i in gym.registry
-              if i.startswith("ALE/") and i.endswith("-v5") and gym.registry[i].entry_point == spec.entry_point}
-        return v5[spec.kwargs["game"]], "atari"
-    if name.startswith("MiniGrid-") and spec is not None:
-        return name, "minigrid"
-    if spec is not None:
-        try:
-            env = gym.make(name)
-        except Exception as e:  # e.g. an optional dependency of that environment is missing
-            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-        if not isinstance(env.action_space, gym.spaces.Discrete):
-            error(f"{name} has no discrete action space; DQN needs one")
-        if not (isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1):
-            error(f"{name} has no flat Box observation; use an Atari, MiniGrid or vector-observation task")
-        env.close()
-        return name, "classic"
-    known = [*ATARI_100K, *MINIGRID_TASKS, *(t[9:-3] for t in MINIGRID_TASKS), *gym.registry]
-    error(f"unknown environment '{name}'{did_you_mean(name, known)}; an Atari-100k game (e.g. Pong, MsPacman) or "
-          f"any ALE id, a MiniGrid task (e.g. FourRooms, MiniGrid-GoToDoor-8x8-v0) or any MiniGrid id, or a "
-          f"gymnasium id with discrete actions, e.g. CartPole-v1")
-
-
-def did_you_mean(name, candidates):
-    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
-    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
-
-
-# MiniGrid observation as one flat vector. The image cells are (object, colour, state) indices, scaled by their
-# largest values in minigrid.core.constants (OBJECT_TO_IDX 'agent' 10, COLOR_TO_IDX 'grey' 5, STATE 'locked' 2).
-# The mission enters as a bag of words over a fixed vocabulary, so GoToDoor's target colour reaches the network.
-IMAGE_SCALE = np.array([10.0, 5.0, 2.0], dtype=np.float32)
-MISSION_WORDS = ["red", "green", "blue", "purple", "yellow", "grey", "door", "key", "ball", "box", "goal", "lava",
-                 "wall", "go", "pick", "open", "put", "next", "get", "avoid", "find", "reach", "unlock", "opening"]
-
-
-class MiniGridObservation(gym.ObservationWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (7 * 7 * 3 + 4 + len(MISSION_WORDS),), np.float32)
-
-    def observation(self, obs):
-        words = set(obs["mission"].split())
-        return np.concatenate([(obs["image"] / IMAGE_SCALE).ravel(), np.eye(4)[obs["direction"]],
-                               [w in words for w in MISSION_WORDS]]).astype(np.float32)
-
-
-def make_env(env_id, family):
-    if family == "atari":  # the Atari-100k protocol (Table 7): no sticky actions, 30 no-ops, 108k-frame cap
-        import ale_py
-        gym.register_envs(ale_py)
-        env = gym.make(env_id, frameskip=1, repeat_action_probability=0.0, full_action_space=False,
-                       max_num_frames_per_episode=108_000)
-        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True,
-                                              terminal_on_life_loss=False)  # life loss: for learning only, in main
-        env = gym.wrappers.FrameStackObservation(env, 4)  # padding: the reset frame, as ReplayBuffer rebuilds it
-    elif family == "minigrid":
-        import minigrid  # noqa: F401
-        env = MiniGridObservation(gym.make(env_id, max_steps=100))  # Table 8: at most 100 steps
-    else:
-        env = gym.make(env_id)  # classic control: flat observations as they are
-    return env
-
-
-def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so two runs with one seed meet the same episodes (rde_sac.py's function)."""
-    return int(np.random.SeedSequence(keys).generate_state(1)[0])
-
-
-def for_learning(reward, terminated, lives, prev_lives, atari, reward_scale):
-    """What the learner sees of a step: on Atari the reward clipped to [-1, 1] and a terminal on each life
-    lost (Table 7), while episodes, returns and the environment itself stay whole games; elsewhere the reward
-    times --reward-scale (MiniGrid: 10, App. B.3's R_1 = 10), while returns are logged on the task's own scale."""
-    if not atari:
-        return float(reward) * reward_scale, bool(terminated)
-    return float(np.clip(reward, -1.0, 1.0)), bool(terminated or (lives is not None and lives < prev_lives))
-
-
-# ---------------------------------------------------------------------------------------------
-# Networks, batched over the ensemble: every parameter has the member as dim 0, one kernel per layer
-# for all members. Layers are drawn from the output backwards by `init_member`, so that re-drawing the
-# last d layers of member k draws what a fresh build draws first.
-# ---------------------------------------------------------------------------------------------
+# Networks, batched over the ensemble: every parameter has the member as dim 0, one kernel per layer for all
+# members. Layers are drawn from the output backwards by `init_member`, so that re-drawing the last d layers of
+# member k draws what a fresh build draws first.
 class EnsembleLinear(nn.Module):
-    """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dims."""
+    """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dim."""
 
     def __init__(self, ens_shape, in_features, out_features):
         super().__init__()
@@ -373,22 +166,20 @@ class EnsembleConv2d(nn.Module):
         return F.conv2d(x, self.weight.flatten(0, 1), self.bias.flatten(), self.stride, groups=groups)
 
 
+NUM_LAYERS = 5  # both Q-networks: Nature CNN (3 conv + 2 linear) for Atari, 5-layer MLP otherwise (Sec. 4.1)
+
+
 class QNetwork(nn.Module):
     """N Q-networks: obs [B, ...] -> Q [N, B, A]. Nature CNN for Atari (Table 7: 32, 64, 64 channels, 8/4/3
     filters, strides 4/2/1, 512 hidden), else a 5-layer MLP (Sec. 4.1)."""
 
-    def __init__(self, num_members, obs_shape, num_actions, hidden, cnn):
+    def __init__(self, N, obs_shape, num_actions, hidden, cnn):
         super().__init__()
         self.cnn = cnn
-        if cnn:
-            self.layers = nn.ModuleList([EnsembleConv2d(num_members, obs_shape[0], 32, 8, 4),
-                                         EnsembleConv2d(num_members, 32, 64, 4, 2),
-                                         EnsembleConv2d(num_members, 64, 64, 3, 1),
-                                         EnsembleLinear((num_members,), 64 * 7 * 7, hidden),
-                                         EnsembleLinear((num_members,), hidden, num_actions)])
-        else:
-            sizes = [obs_shape[0], hidden, hidden, hidden, hidden, num_actions]
-            self.layers = nn.ModuleList(EnsembleLinear((num_members,), i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        convs = [EnsembleConv2d(N, i, o, k, s) for i, o, k, s in [(obs_shape[0], 32, 8, 4), (32, 64, 4, 2),
+                                                                  (64, 64, 3, 1)]] if cnn else []
+        sizes = [64 * 7 * 7, hidden, num_actions] if cnn else [obs_shape[0], *[hidden] * 4, num_actions]
+        self.layers = nn.ModuleList(convs + [EnsembleLinear((N,), i, o) for i, o in zip(sizes[:-1], sizes[1:])])
 
     def forward(self, obs):
         *hidden, output = self.layers  # a list (slicing a ModuleList builds a new one, each call)
@@ -430,10 +221,9 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """Adam (as torch.optim.Adam) over parameters whose dim 0 is the member, with a bias-correction step
-    count per member of every parameter, so that `reset_member` can make one member's state (in all or
-    some parameters) a fresh Adam's. One pass of torch._foreach_* ops updates all parameters; the bias
-    corrections of all parameters and members are computed together, once per step."""
+    """torch.optim.Adam over parameters whose dim 0 is the member, with a bias-correction step count per member of
+    every parameter, so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's.
+    One pass of torch._foreach_* ops updates all parameters and members."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -443,23 +233,21 @@ class EnsembleAdam(torch.optim.Optimizer):
         for group in self.param_groups:
             (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
             params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
             for p in params:
                 if not self.state[p]:
                     self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
                                          exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
-            states = [self.state[p] for p in params]
-            grads, steps = [p.grad for p in params], [s["step"] for s in states]
+            if not params:
+                continue
+            states, per_member = [self.state[p] for p in params], [(-1,) + (1,) * (p.dim() - 1) for p in params]
             exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            torch._foreach_add_(steps, 1)
-            step = torch.stack(steps)  # [params, N], float64: exact counts, as torch's Python floats
+            torch._foreach_add_([s["step"] for s in states], 1)
+            step = torch.stack([s["step"] for s in states])  # [params, N], float64: exact counts, as torch's
             step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
             bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
-            per_member = [(-1,) + (1,) * (p.dim() - 1) for p in params]
-            torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
+            torch._foreach_lerp_(exp_avg, [p.grad for p in params], 1 - beta1)
             torch._foreach_mul_(exp_avg_sq, beta2)
-            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
+            torch._foreach_addcmul_(exp_avg_sq, [p.grad for p in params], [p.grad for p in params], value=1 - beta2)
             # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
             denom = torch._foreach_sqrt(exp_avg_sq)
             torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
@@ -467,9 +255,7 @@ class EnsembleAdam(torch.optim.Optimizer):
             torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
             torch._foreach_addcdiv_(params, exp_avg, denom)
 
-    # torch wraps an optimizer's step() for its profiler and step hooks, which cost about 0.1 ms a call on a CPU (a
-    # third of a small network's whole step); we use neither, and mark the step as wrapped so that it stays bare.
-    step.hooked = True
+    step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
 
     @torch.no_grad()
     def reset_member(self, k, params=None):
@@ -479,56 +265,20 @@ class EnsembleAdam(torch.optim.Optimizer):
                 value[k] = 0
 
     def load_state_dict(self, state_dict):
-        """torch's, then every state tensor onto its parameter's device: torch leaves 'step' where it was
-        loaded (a checkpoint is loaded on the CPU), and a CUDA run's next step would mix devices."""
+        """torch's, then every state tensor onto its parameter's device (torch leaves 'step' where it was loaded)."""
         super().load_state_dict(state_dict)
         for p, state in self.state.items():
-            for key, value in state.items():
-                state[key] = value.to(p.device)
-
-
-class EnsembleRMSprop(EnsembleAdam):
-    """RMSprop (as torch.optim.RMSprop: alpha 0.99, eps 1e-8, no momentum, not centred; the MiniGrid optimizer
-    of Table 8) over parameters with the member as dim 0, in one pass of torch._foreach_* ops. Its only state
-    is the running mean of g^2, which `reset_member` (EnsembleAdam's) zeroes for one member: that member's next
-    step is a fresh RMSprop's."""
-
-    def __init__(self, params, lr, alpha=0.99, eps=1e-8):
-        torch.optim.Optimizer.__init__(self, params, dict(lr=lr, alpha=alpha, eps=eps))
-
-    @torch.no_grad()
-    def step(self):
-        for group in self.param_groups:
-            alpha, lr, eps = group["alpha"], group["lr"], group["eps"]
-            params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            for p in params:
-                if not self.state[p]:
-                    self.state[p]["square_avg"] = torch.zeros_like(p)
-            grads, square_avg = [p.grad for p in params], [self.state[p]["square_avg"] for p in params]
-            torch._foreach_mul_(square_avg, alpha)
-            torch._foreach_addcmul_(square_avg, grads, grads, value=1 - alpha)
-            denom = torch._foreach_sqrt(square_avg)
-            torch._foreach_add_(denom, eps)
-            torch._foreach_addcdiv_(params, grads, denom, value=-lr)
-
-    step.hooked = True  # bare, as EnsembleAdam's
-
-
-def make_optimizer(ens, name, lr):
-    """One optimizer over the whole Q-network, one foreach pass per step; its state is per parameter and member,
-    so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
-    return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
+            state.update({key: value.to(p.device) for key, value in state.items()})
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer: single frames stored once, on the training device. Slot i holds the newest frame of
-# s_t with a_t, the clipped reward and the learning terminal; s_{t+1} is slot i + 1. An episode's last
-# observation takes a slot of its own, which starts no transition. Stacks are rebuilt at sampling time,
-# repeating an episode's first frame before its start (FrameStackObservation's padding).
-# ---------------------------------------------------------------------------------------------
+# Replay buffer: single frames stored once, on the training device. Slot i holds the newest frame of s_t with a_t,
+# the clipped reward and the learning terminal; s_{t+1} is slot i + 1. An episode's last observation takes a slot
+# of its own, which starts no transition. Stacks are rebuilt at sampling time, repeating an episode's first frame
+# before its start (FrameStackObservation's padding).
 class ReplayBuffer:
+    TENSORS = ["frames", "action", "reward", "terminal", "first", "valid"]  # what a checkpoint keeps
+
     def __init__(self, capacity, frame_shape, dtype, stack, device):
         self.frames = torch.zeros(capacity, *frame_shape, dtype=dtype, device=device)
         self.action = torch.zeros(capacity, dtype=torch.long, device=device)
@@ -566,9 +316,9 @@ class ReplayBuffer:
         return torch.stack(cols[::-1], dim=1)
 
     def sample(self, batch_size, tries=16):
-        # Uniform over valid slots without a host sync: the first valid one of `tries` uniform draws. Few
-        # slots are invalid (one per episode, and `stack` at the write position), so all `tries` miss with
-        # probability (invalid fraction)^16; those fall back to the newest transition.
+        # Uniform over valid slots without a host sync: the first valid one of `tries` uniform draws. Few slots are
+        # invalid (one per episode, and `stack` at the write position), so all `tries` miss with probability
+        # (invalid fraction)^16; those fall back to the newest transition.
         cand = torch.randint(0, self.size, (tries, batch_size), device=self.frames.device)
         ok = self.valid[cand]
         idx = cand.gather(0, ok.byte().argmax(dim=0, keepdim=True)).squeeze(0)
@@ -580,7 +330,6 @@ class ReplayBuffer:
 # ---------------------------------------------------------------------------------------------
 # RDE: the schedule of Alg. 1, the selection of Eq. 2 and the reset of one member (Sec. 3).
 # Pure functions of their arguments; rde_sac.py and rde_wcsac.py carry the same copies.
-# ---------------------------------------------------------------------------------------------
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|).
 
@@ -625,17 +374,18 @@ def oldest_member(num_resets, num_members):
 
 
 def reset_member(ens, optimizer, k, depth):
-    """Alg. 1, 'Reset theta_k' with a reset depth (Sec. 4.1): the last `depth` layers of member k's Q-network
-    are drawn afresh, copied into its target network, and their optimizer state becomes a fresh optimizer's.
-    Earlier layers, other members and the replay buffer do not change."""
+    """Alg. 1, 'Reset theta_k' with a reset depth (Sec. 4.1): the last `depth` layers of member k's Q-network are
+    drawn afresh, copied into its target network, and their optimizer state becomes a fresh optimizer's. Earlier
+    layers, other members and the replay buffer do not change."""
     ens.init_member(k, depth)
     optimizer.reset_member(k, [p for layer in ens.q.layers[::-1][:depth] for p in layer.parameters()])
 
 
 @torch.no_grad()
 def composite_action(ens, obs, beta, num_resets, generator=None):
-    """Alg. 1 for DQN: every member proposes its greedy action a^i; the oldest member's Q scores each
-    proposal; one is sampled with p_select (Eq. 2), uniform before the first reset. obs [1, ...]."""
+    """Alg. 1 for DQN: every member proposes its greedy action a^i; the oldest member's Q scores each proposal;
+    one is sampled with p_select (Eq. 2), uniform before the first reset. obs [1, ...]; returns the action [1]
+    and the chosen member [1], both on the device."""
     q = ens.q(obs).squeeze(1)  # [N, A]: one batched forward gives every member's Q
     proposals = q.argmax(dim=-1)  # [N]
     if num_resets == 0:
@@ -647,14 +397,14 @@ def composite_action(ens, obs, beta, num_resets, generator=None):
 
 
 def select_action(ens, obs, epsilon, beta, num_resets, num_actions, device, rng=np.random, generator=None):
-    """Epsilon-greedy over the composite agent: the coin is tossed first; a random action involves no member.
-    Random draws from `rng` (np.random or a RandomState) and `generator` (torch; None: the global one).
-    Returns (action, chosen member or None)."""
+    """Epsilon-greedy around the composite agent: the coin is tossed first, and a random action involves no member.
+    Draws from `rng` (np.random or a RandomState) and `generator` (torch's; None: the global one). Returns the
+    action (a Python int) and the chosen member (a tensor [1] on the device, or None)."""
     if rng.random() < epsilon:
         return int(rng.randint(num_actions)), None
-    obs_t = torch.as_tensor(np.asarray(obs)[None], device=device)
-    action, chosen = torch.cat(composite_action(ens, obs_t, beta, num_resets, generator)).tolist()  # one host sync
-    return action, chosen
+    action, chosen = composite_action(ens, torch.as_tensor(np.asarray(obs)[None], device=device), beta, num_resets,
+                                      generator)
+    return action.tolist()[0], chosen  # the action's copy to the host: the step's one sync
 
 
 def linear_schedule(start_e, end_e, duration, t):
@@ -664,9 +414,42 @@ def linear_schedule(start_e, end_e, duration, t):
 
 
 # ---------------------------------------------------------------------------------------------
-# DQN's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N').
-# Losses are [N] (one per member); shapes are [N, B] throughout.
-# ---------------------------------------------------------------------------------------------
+# DQN's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N'): one optimizer
+# (EnsembleAdam above, or Table 8's RMSprop), losses [N] (one per member), shapes [N, B] throughout.
+class EnsembleRMSprop(EnsembleAdam):
+    """torch.optim.RMSprop (alpha 0.99, eps 1e-8, no momentum, not centred; Table 8's MiniGrid optimizer) over
+    parameters with the member as dim 0, in one foreach pass. Its one state, the running mean of g^2, is what
+    EnsembleAdam's `reset_member` zeroes: that member's next step is a fresh RMSprop's."""
+
+    def __init__(self, params, lr, alpha=0.99, eps=1e-8):
+        torch.optim.Optimizer.__init__(self, params, dict(lr=lr, alpha=alpha, eps=eps))
+
+    @torch.no_grad()
+    def step(self):
+        for group in self.param_groups:
+            alpha, lr, eps = group["alpha"], group["lr"], group["eps"]
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            for p in params:
+                if not self.state[p]:
+                    self.state[p]["square_avg"] = torch.zeros_like(p)
+            grads, square_avg = [p.grad for p in params], [self.state[p]["square_avg"] for p in params]
+            torch._foreach_mul_(square_avg, alpha)
+            torch._foreach_addcmul_(square_avg, grads, grads, value=1 - alpha)
+            denom = torch._foreach_sqrt(square_avg)
+            torch._foreach_add_(denom, eps)
+            torch._foreach_addcdiv_(params, grads, denom, value=-lr)
+
+    step.hooked = True  # bare, as EnsembleAdam's
+
+
+def make_optimizer(ens, name, lr):
+    """One optimizer over the whole Q-network, one foreach pass per step; its state is per parameter and member,
+    so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
+    return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
+
+
 def dqn_loss(ens, batch, gamma):
     obs, action, reward, next_obs, terminal = batch
     with torch.no_grad():
@@ -688,8 +471,11 @@ def clip_grad_norm_per_member(params, max_norm):
     torch._foreach_mul_(grads, [scale.view((-1,) + (1,) * (g.dim() - 1)) for g in grads])
 
 
+STATS = ["q_loss", "q_value"]  # dqn_update's, per member, in progress.csv
+
+
 def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
-    """One gradient step of every member. Returns detached per-member [loss, mean Q] (no host sync)."""
+    """One gradient step of every member. Returns detached per-member STATS [2, N] (no host sync)."""
     loss, q = dqn_loss(ens, batch, gamma)
     optimizer.zero_grad(set_to_none=True)
     loss.sum().backward()
@@ -700,9 +486,9 @@ def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, epsilon, beta, num_resets, device, seed, global_step):
-    """The composite agent with a small epsilon, proposals sampled from p_select as in training. On Atari an
-    episode is a whole game and the return is unclipped. Its random draws come from generators of its own,
-    seeded by (seed, step), so that how often and how long one evaluates never changes the training run."""
+    """The composite agent with a small epsilon, proposals sampled from p_select as in training; on Atari whole
+    games, unclipped. Its random draws come from generators of its own, seeded by (seed, step), so that how often
+    and how long one evaluates never changes the training run. Returns the evaluation row."""
     rng = np.random.RandomState(episode_seed(seed, 1, global_step))
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns = []
@@ -715,79 +501,290 @@ def evaluate(ens, env, episodes, epsilon, beta, num_resets, device, seed, global
             obs, reward, terminated, truncated, _ = env.step(action)
             ret, done = ret + float(reward), terminated or truncated
         returns.append(ret)
-    return float(np.mean(returns)), float(np.std(returns))
+    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns))}
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging and checkpoints. CSV rows are flushed as written; a checkpoint is written to a temporary
-# file and renamed, so an interrupted run keeps its logs and its last complete checkpoint.
+# Algorithm 1. The edges it calls (arguments, environments, the run folder, logs, checkpoints) follow it.
+def main(argv=None):
+    args = parse_args(argv)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    atari = args.family == "atari"
+    env, eval_env = make_env(args.env_id, args.family), make_env(args.env_id, args.family)
+    obs_shape, num_actions, N = env.observation_space.shape, int(env.action_space.n), args.num_members
+    depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, exact_ratio(args.replay_ratio)
+    # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
+    ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
+    optimizer = make_optimizer(ens, args.optimizer, args.lr)
+    # A run shorter than --buffer-size keeps every transition: a slot each, and one per episode for its last
+    # observation (at most one per step), so 2 * total + 1 slots suffice.
+    rb = ReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 1), obs_shape[1:] if atari else obs_shape,
+                      torch.uint8 if atari else torch.float32, obs_shape[0] if atari else 1, device)
+    # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
+    loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
+                           stats_sum=torch.zeros(len(STATS), N, device=device), stats_count=0,
+                           chosen_counts=torch.zeros(N, dtype=torch.long, device=device), checkpointed_at=0,
+                           rows={"progress": 0, "evals": 0, "resets": 0})
+    if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
+        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizer, rb,
+                               args.checkpoint_interval, device)
+    log = RunLog(args, device, loop, {
+        "progress": ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", *STATS, "epsilon",
+                     "oldest", *[f"p_select_{k}" for k in range(N)]],
+        "evals": ["global_step", "return_mean", "return_std"], "resets": ["global_step", "grad_step", "member"]},
+        STATS, f"{args.method} on {args.env} ({args.env_id}{', Atari-100k protocol' if atari else ''}), N={N}, "
+        f"RR={args.replay_ratio}, reset depth {args.reset_depth}, device={device}",
+        "--hidden-size 64 --batch-size 64 --total-timesteps 100000 (MiniGrid, classic control)")
+    checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
+    try:
+        reset_due(ens, optimizer, loop, args.reset_interval, rr, depth, log)  # a checkpoint is taken before them
+        obs, info = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+        lives = info.get("lives")
+        while loop.global_step < args.total_timesteps:
+            loop.global_step += 1
+            t = loop.global_step
+            # Alg. 1: every member proposes a_t^i; sample a_t with p_select (Eq. 2); epsilon-greedy around it.
+            epsilon = 1.0 if t <= args.learning_starts else linear_schedule(args.start_e, args.end_e,
+                                                                           args.exploration_steps, t)
+            action, chosen = select_action(ens, obs, epsilon, args.beta, loop.num_resets, num_actions, device)
+            if chosen is not None:
+                loop.chosen_counts[chosen] += 1
+            # Alg. 1: execute a_t, store the transition in D (on Atari a clipped reward, a terminal at each life lost).
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari,
+                                                  args.reward_scale)
+            rb.add(obs, action, learn_reward, terminal, next_obs, terminated or truncated)
+            obs, lives, loop.ep_return, loop.ep_length = (next_obs, info.get("lives"), loop.ep_return + float(reward),
+                                                          loop.ep_length + 1)
+            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
+            while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
+                loop.stats_sum += dqn_update(ens, optimizer, rb.sample(args.batch_size), args.gamma,
+                                             args.max_grad_norm)
+                loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
+            # Target networks: every --target-update-interval env steps (SB3's period; Tables 7-8).
+            if t > args.learning_starts and t % args.target_update_interval == 0:
+                ens.update_targets(args.tau)
+            if terminated or truncated:  # a whole game on Atari, never a lost life
+                log.episode(loop, {"epsilon": round(epsilon, 6)})
+                loop.episode += 1
+                obs, info = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+                lives = info.get("lives")
+            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
+            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
+            if t % args.eval_interval == 0 or t == args.total_timesteps:
+                start = time.time()
+                log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.eval_epsilon, args.beta,
+                                              loop.num_resets, device, args.seed, t), time.time() - start)
+            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
+            if ((terminated or truncated) and args.checkpoint_interval
+                    and t // args.checkpoint_interval > loop.checkpointed_at // args.checkpoint_interval):
+                loop.checkpointed_at = t
+                save_checkpoint(checkpoint, ens, optimizer, rb, loop, args.checkpoint_buffer == "yes")
+            if t == args.total_timesteps and args.save_model:
+                save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
+            reset_due(ens, optimizer, loop, args.reset_interval, rr, depth, log)
+            log.step(loop)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        log.close()
+    env.close()
+    eval_env.close()
+    return log.run_dir
+
+
+def reset_due(ens, optimizer, loop, reset_interval, rr, depth, log):
+    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
+    while loop.num_resets < num_resets_due(loop.global_step, reset_interval, ens.num_members, rr):
+        k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
+        reset_member(ens, optimizer, k, depth)
+        loop.num_resets += 1
+        log.reset(loop, k)
+
+
 # ---------------------------------------------------------------------------------------------
-class CSVLog:
-    """A CSV file written row by row. With `keep`, an existing file is cut to its first `keep` rows
-    (those before the checkpoint a run resumes from) and continued."""
+# The edges: arguments, environments, the run folder, logs and checkpoints.
+def parse_args(argv=None):
+    """The command line (or, with --resume, the run's config.json), the flags left unset given their task's
+    defaults (PER_TASK), every value checked: one line, exit 2."""
+    p = arguments()
+    args = p.parse_args(argv)
+    if args.resume:
+        args = resumed(p, args, "rde_dqn")
+    args.env_id, args.family = resolve_env(args.env, p.error)
+    defaults = {name: values[FAMILIES.index(args.family)] for name, values in PER_TASK.items()}
+    if args.family == "atari":  # per game: Tables 6 and 7
+        game = args.env_id[len("ALE/"):-len("-v5")]
+        defaults.update(reset_interval=40_000 if game in RESET_INTERVAL_40K else 80_000,
+                        reset_depth=2 if game in RESET_LAST_2 else 1)
+    elif args.family == "minigrid" and ("FourRooms" in args.env_id or "SimpleCrossing" in args.env_id):
+        defaults["reset_interval"] = 100_000  # Table 8: 1e5 for these, 2e5 for the other tasks
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    for name in ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
+                 "eval_episodes", "target_update_interval", "exploration_steps"]:
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.replay_ratio > 0:
+        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
+    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
+        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
+    depth = str(args.reset_depth)
+    if depth != "all" and not (depth.isdigit() and 1 <= int(depth) <= NUM_LAYERS):
+        p.error(f"--reset-depth must be a number of layers (1-{NUM_LAYERS}) or 'all', got '{depth}'")
+    args.reset_depth = depth if depth == "all" else int(depth)
+    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.max_grad_norm > 0 and args.lr > 0
+            and args.reward_scale > 0 and all(math.isfinite(v) for v in (args.lr, args.reward_scale, args.beta))):
+        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1, --max-grad-norm > 0, and finite --lr > 0, --reward-scale > 0 "
+                "and --beta")
+    if not all(0 <= e <= 1 for e in (args.start_e, args.end_e, args.eval_epsilon)):
+        p.error("--start-e, --end-e and --eval-epsilon must lie in [0, 1]")
+    if args.threads < 0:
+        p.error(f"--threads must be >= 0, got {args.threads}")
+    if not 0 <= args.seed < 2**32:
+        p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
+    args.script, args.method = "rde_dqn", method_name("DQN", args.num_members, args.reset_interval)
+    if args.tensorboard:
+        try:
+            import torch.utils.tensorboard  # noqa: F401
+        except ImportError:
+            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
+    return args
 
-    def __init__(self, path, fields, keep=None):
-        if keep is not None:
-            with open(path, newline="") as f:
-                lines = f.readlines()[:keep + 1]
-            with open(path, "w", newline="") as f:
-                f.writelines(lines)
-        self.file = open(path, "a" if keep is not None else "w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        self.rows = keep or 0
-        if keep is None:
-            self.writer.writeheader()
-            self.file.flush()
 
-    def write(self, row):
-        self.writer.writerow(row)
-        self.file.flush()
-        self.rows += 1
+# The 26 games of Atari-100k and the five MiniGrid tasks of Table 8 (App. B.3 lists SimpleCrossingS9N1 twice; the
+# fifth is LavaGapS7).
+ATARI_100K = ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone", "Boxing", "Breakout",
+              "ChopperCommand", "CrazyClimber", "DemonAttack", "Freeway", "Frostbite", "Gopher", "Hero", "Jamesbond",
+              "Kangaroo", "Krull", "KungFuMaster", "MsPacman", "Pong", "PrivateEye", "Qbert", "RoadRunner", "Seaquest",
+              "UpNDown"]
+MINIGRID_TASKS = ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "MiniGrid-SimpleCrossingS9N1-v0",
+                  "MiniGrid-FourRooms-v0", "MiniGrid-LavaGapS7-v0"]
 
 
-BUFFER_TENSORS = ["frames", "action", "reward", "terminal", "first", "valid"]
+def resolve_env(name, error):
+    """(gymnasium id, family) of an Atari-100k game (any case, e.g. 'pong', 'Ms Pacman') or any registered ALE id, a
+    MiniGrid task (its id or short name, e.g. 'FourRooms') or any gymnasium id with discrete actions ('classic').
+    Every ALE id (BreakoutNoFrameskip-v4, ...) names a game whose variants differ only in frame skip and sticky
+    actions, which make_env's Atari-100k protocol sets itself: each maps to the game's ALE/<Game>-v5."""
+    key = name.lower().replace(" ", "").replace("_", "")
+    games = {g.lower(): g for g in ATARI_100K}
+    tasks = {**{t.lower(): t for t in MINIGRID_TASKS}, **{t[9:-3].lower(): t for t in MINIGRID_TASKS}}  # FourRooms
+    if key in games:
+        return f"ALE/{games[key]}-v5", "atari"
+    if key in tasks:
+        return tasks[key], "minigrid"
+    for module in ("ale_py", "minigrid"):  # importing each registers its ids (ALE/..., MiniGrid-...)
+        try:
+            importlib.import_module(module)
+        except ImportError:  # then none of its ids is registered
+            pass
+    spec = gym.registry.get(name)
+    if spec is not None and spec.entry_point == "ale_py.env:AtariEnv":
+        v5 = {gym.registry[i].kwargs["game"]: i for i in gym.registry
+              if i.startswith("ALE/") and i.endswith("-v5") and gym.registry[i].entry_point == spec.entry_point}
+        return v5[spec.kwargs["game"]], "atari"
+    if name.startswith("MiniGrid-") and spec is not None:
+        return name, "minigrid"
+    if spec is not None:
+        try:
+            env = gym.make(name)
+        except Exception as e:  # e.g. an optional dependency of that environment is missing
+            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+        if not isinstance(env.action_space, gym.spaces.Discrete):
+            error(f"{name} has no discrete action space; DQN needs one")
+        if not (isinstance(env.observation_space, gym.spaces.Box) and len(env.observation_space.shape) == 1):
+            error(f"{name} has no flat Box observation; use an Atari, MiniGrid or vector-observation task")
+        env.close()
+        return name, "classic"
+    known = [*ATARI_100K, *MINIGRID_TASKS, *(t[9:-3] for t in MINIGRID_TASKS), *gym.registry]
+    error(f"unknown environment '{name}'{did_you_mean(name, known)}; an Atari-100k game (e.g. Pong, MsPacman) or "
+          f"any ALE id, a MiniGrid task (e.g. FourRooms, MiniGrid-GoToDoor-8x8-v0) or any MiniGrid id, or a "
+          f"gymnasium id with discrete actions, e.g. CartPole-v1")
+
+
+# MiniGrid observation as one flat vector. The image cells are (object, colour, state) indices, scaled by their
+# largest values in minigrid.core.constants (OBJECT_TO_IDX 'agent' 10, COLOR_TO_IDX 'grey' 5, STATE 'locked' 2).
+# The mission enters as a bag of words over a fixed vocabulary, so GoToDoor's target colour reaches the network.
+IMAGE_SCALE = np.array([10.0, 5.0, 2.0], dtype=np.float32)
+MISSION_WORDS = ["red", "green", "blue", "purple", "yellow", "grey", "door", "key", "ball", "box", "goal", "lava",
+                 "wall", "go", "pick", "open", "put", "next", "get", "avoid", "find", "reach", "unlock", "opening"]
+
+
+class MiniGridObservation(gym.ObservationWrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (7 * 7 * 3 + 4 + len(MISSION_WORDS),), np.float32)
+
+    def observation(self, obs):
+        words = set(obs["mission"].split())
+        return np.concatenate([(obs["image"] / IMAGE_SCALE).ravel(), np.eye(4)[obs["direction"]],
+                               [w in words for w in MISSION_WORDS]]).astype(np.float32)
+
+
+def make_env(env_id, family):
+    if family == "atari":  # the Atari-100k protocol (Table 7): no sticky actions, 30 no-ops, 108k-frame cap
+        import ale_py  # noqa: F401  (registers the ALE ids)
+        env = gym.make(env_id, frameskip=1, repeat_action_probability=0.0, full_action_space=False,
+                       max_num_frames_per_episode=108_000)
+        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True,
+                                              terminal_on_life_loss=False)  # life loss: for learning only, in main
+        return gym.wrappers.FrameStackObservation(env, 4)  # padding: the reset frame, as ReplayBuffer rebuilds it
+    if family == "minigrid":
+        import minigrid  # noqa: F401
+        return MiniGridObservation(gym.make(env_id, max_steps=100))  # Table 8: at most 100 steps
+    return gym.make(env_id)  # classic control: flat observations as they are
+
+
+def for_learning(reward, terminated, lives, prev_lives, atari, reward_scale):
+    """What the learner sees of a step: on Atari the reward clipped to [-1, 1] and a terminal at each life lost
+    (Table 7), while episodes, returns and the environment stay whole games; elsewhere the reward times
+    --reward-scale (MiniGrid: App. B.3's R_1 = 10), while returns are logged on the task's own scale."""
+    if not atari:
+        return float(reward) * reward_scale, bool(terminated)
+    return float(np.clip(reward, -1.0, 1.0)), bool(terminated or (lives is not None and lives < prev_lives))
+
+
+def episode_seed(*keys):
+    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
+    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
 def save_checkpoint(path, ens, optimizer, rb, loop, with_buffer):
+    """The whole run state, written to a temporary file and renamed: the previous checkpoint stays whole until
+    this one is."""
     state = {"script": "rde_dqn", "num_members": ens.num_members, "ensemble": ens.state_dict(),
-             "optimizer": optimizer.state_dict(), "loop": loop,
+             "optimizer": optimizer.state_dict(), "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                      "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
-             # copy=True: torch.save writes a slice's whole storage, a partly filled buffer's full capacity
-             "buffer": {**{name: getattr(rb, name)[:rb.size].to("cpu", copy=True) for name in BUFFER_TENSORS},
+             # copies of the filled slots: a slice would be saved with the whole capacity behind it
+             "buffer": {**{name: getattr(rb, name)[:rb.size].to("cpu", copy=True) for name in rb.TENSORS},
                         "pos": rb.pos, "new_episode": rb.new_episode, "newest": rb.newest} if with_buffer else None}
     with open(path + ".tmp", "wb") as f:
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)  # atomic: the previous checkpoint stays whole until this one is
+    os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval):
+def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval, device):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
-    try:
-        # on the CPU: RNG states must stay there; load_state_dict and the buffer's copy move the rest to the device
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file: RNG states
-    except FileNotFoundError:
-        run_dir = os.path.dirname(path)
-        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
-                    if checkpoint_interval == 0 else
-                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
-                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != "rde_dqn":
-        usage_error(f"{path} was not written by rde_dqn.py")
-    if state["num_members"] != ens.num_members:
-        usage_error(f"{path} holds {state['num_members']} members, the run's config {ens.num_members}")
+    state = read_checkpoint(path, "rde_dqn", ens.num_members, checkpoint_interval)
     try:
         ens.load_state_dict(state["ensemble"])
         optimizer.load_state_dict(state["optimizer"])
         buffer = state["buffer"]
         if buffer is not None:
             rb.size = len(buffer["frames"])
-            for name in BUFFER_TENSORS:
+            for name in rb.TENSORS:
                 getattr(rb, name)[:rb.size] = buffer[name]
             rb.pos, rb.new_episode, rb.newest = buffer["pos"], buffer["new_episode"], buffer["newest"]
     except (RuntimeError, KeyError, ValueError) as e:
@@ -797,23 +794,7 @@ def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval):
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-    return state["loop"]
-
-
-RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
-
-
-def claim_run_dir(run_dir, overwrite):
-    """Never lose a run: a folder that holds another run's logs is refused (one line), unless --overwrite,
-    which removes those logs first. Called before anything is written."""
-    found = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else [])
-                   if f in RUN_FILES or f.startswith("events.out.tfevents."))
-    if found and not overwrite:
-        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
-                    f"--resume {run_dir} to continue that run, or --overwrite to replace it")
-    for f in found:
-        os.remove(os.path.join(run_dir, f))
-    os.makedirs(run_dir, exist_ok=True)
+    return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 
 def save_model(path, ens, args):
@@ -821,186 +802,251 @@ def save_model(path, ens, args):
     os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
 
 
-def speed_note(seconds_per_step, steps_left, device, quick_run):
-    """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
-    seconds = seconds_per_step * steps_left
-    days = int(seconds // 86400)
-    eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600
-           else f"{seconds / 60:.0f} min")
-    note = (f"{1 / seconds_per_step:.1f} env steps/s after the first updates: the remaining {steps_left} steps "
-            f"take about {eta} on the {device.type.upper()}")
-    if device.type == "cpu" and days:
-        note += f"; paper scale needs a GPU (--cuda), or a quick CPU run: {quick_run}"
-    return note
+# ----------------------------------------------------------------------------- the same in every script
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def reset_due(ens, optimizer, num_resets, global_step, grad_step, replay_ratio, reset_interval, depth, log, write):
-    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step
-    `global_step`, each written to resets.csv and printed. Returns the number of resets done."""
-    while num_resets < num_resets_due(global_step, reset_interval, ens.num_members, replay_ratio):
-        member = oldest_member(num_resets, ens.num_members)  # theta_k: the member reset longest ago
-        reset_member(ens, optimizer, member, depth)
-        num_resets += 1
-        log.write({"global_step": global_step, "grad_step": grad_step, "member": member})
-        write(f"step {global_step}: reset member {member}")
-    return num_resets
+def usage_error(message):
+    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+    Parser(prog=os.path.basename(__file__)).error(message)
 
 
-# What a CPU does in hours (Atari's Nature CNN is what costs there: a GPU is what Atari-100k needs).
-QUICK_RUN = "--hidden-size 64 --batch-size 64 --total-timesteps 100000 (MiniGrid, classic control)"
+def integer(text):
+    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
+    return int(value)
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+def ratio(text):
+    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+
+
+def method_name(base, num_members, reset_interval):
+    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
+    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
+def did_you_mean(name, candidates):
+    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+def resumed(p, args, script):
+    """--resume: the run's own config.json; flags added since the run was started take their defaults, and only
+    --cuda and --progress-bar come from the command line."""
+    try:
+        with open(os.path.join(args.resume, "config.json")) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
+    if not isinstance(config, dict) or config.get("script") != script:
+        p.error(f"--resume {args.resume}: not a run of {script}.py")
+    values = {**vars(p.parse_args([])), **config}
+    values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
+    values.pop("device", None)
+    return argparse.Namespace(**values)
+
+
+RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
+
+
+def claim_run_dir(args, device):
+    """The run folder, locked for this process (a lock the system drops when the process ends, however it ends).
+    A new run never takes a folder holding another run's logs (one line) unless --overwrite, which removes them;
+    then config.json is written. Returns the folder and its lock."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        lock = os.open(run_dir, os.O_RDONLY)  # the folder itself, so that the lock writes nothing into it
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        usage_error(f"{run_dir} is in use by another run that is still going")
+    except OSError as e:
+        usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
     if not args.resume:
-        claim_run_dir(run_dir, args.overwrite)
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
-
-    atari = args.family == "atari"
-    env, eval_env = make_env(args.env_id, args.family), make_env(args.env_id, args.family)
-    obs_shape, num_actions, N = env.observation_space.shape, int(env.action_space.n), args.num_members
-    depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, exact_ratio(args.replay_ratio)
-    ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
-    optimizer = make_optimizer(ens, args.optimizer, args.lr)
-    # --buffer-size slots; a run shorter than that keeps every transition: a slot each, and one per episode for its
-    # last observation (at most one per step), so 2 * total + 1 slots suffice.
-    rb = ReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 1), obs_shape[1:] if atari else obs_shape,
-                      torch.uint8 if atari else torch.float32, obs_shape[0] if atari else 1, device)
-    loop = {"global_step": 0, "grad_step": 0, "num_resets": 0, "episode": 0, "stats_sum": torch.zeros(2, N),
-            "stats_count": 0, "chosen_counts": torch.zeros(N, dtype=torch.long), "checkpointed_at": 0, "rows": {}}
-    if args.resume:
-        loop = load_checkpoint(checkpoint_path, ens, optimizer, rb, args.checkpoint_interval)  # before any log
-    else:
+        found = sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events.out.tfevents."))
+        if found and not args.overwrite:
+            usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
+                        f"--resume {run_dir} to continue that run, or --overwrite to replace it")
+        for f in found:
+            os.remove(os.path.join(run_dir, f))
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
-    rows = loop["rows"]
-    progress = CSVLog(os.path.join(run_dir, "progress.csv"),
-                      ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", "q_loss", "q_value",
-                       "epsilon", "oldest", *[f"p_select_{k}" for k in range(N)]], rows.get("progress"))
-    evals = CSVLog(os.path.join(run_dir, "evals.csv"), ["global_step", "return_mean", "return_std"], rows.get("evals"))
-    resets = CSVLog(os.path.join(run_dir, "resets.csv"), ["global_step", "grad_step", "member"], rows.get("resets"))
-    writer = None
-    if args.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(run_dir, purge_step=loop["global_step"] + 1 if args.resume else None)
-    print(f"{args.method} on {args.env} ({args.env_id}{', Atari-100k protocol' if atari else ''}), N={N}, "
-          f"RR={args.replay_ratio}, reset depth {args.reset_depth}, device={device}; "
-          f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
-          file=sys.stderr, flush=True)  # on its own line, before the bar
-    from tqdm import tqdm
-    bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
-               mininterval=1.0)
+    return run_dir, lock
 
-    grad_step, num_resets, episode = loop["grad_step"], loop["num_resets"], loop["episode"]
-    stats_sum, stats_count = loop["stats_sum"].to(device), loop["stats_count"]
-    chosen_counts, checkpointed_at = loop["chosen_counts"], loop["checkpointed_at"]
-    # A checkpoint holds the agent before the resets of its step (they come after its evaluation): do them now.
-    num_resets = reset_due(ens, optimizer, num_resets, loop["global_step"], grad_step, rr, args.reset_interval, depth,
-                           resets, bar.write)
-    obs, info = env.reset(seed=episode_seed(args.seed, 0, episode))
-    lives = info.get("lives")
-    ep_return, ep_length = 0.0, 0
-    last_row_time, last_row_step, eval_time, eval_seconds = time.time(), loop["global_step"], 0.0, 0.0
-    first_update = None  # (time, env step, eval seconds) at this process's first update, for speed_note
-    tb_names = {"episodic_return": "charts/episodic_return", "episodic_length": "charts/episodic_length",
-                "SPS": "charts/SPS", "epsilon": "charts/epsilon", "q_loss": "losses/td_loss",
-                "q_value": "losses/q_values"}  # CleanRL's dqn.py names
+
+def read_checkpoint(path, script, num_members, checkpoint_interval):
+    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
     try:
-        for global_step in range(loop["global_step"] + 1, args.total_timesteps + 1):
-            # Alg. 1: every member proposes a_t^i; sample a_t with p_select (Eq. 2); epsilon-greedy around it.
-            epsilon = 1.0 if global_step <= args.learning_starts else linear_schedule(
-                args.start_e, args.end_e, args.exploration_steps, global_step)
-            action, chosen = select_action(ens, obs, epsilon, args.beta, num_resets, num_actions, device)
-            if chosen is not None:
-                chosen_counts[chosen] += 1
-            # Alg. 1: execute a_t, store the transition in D (clipped reward, life-loss terminal on Atari).
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari,
-                                                  args.reward_scale)
-            lives = info.get("lives")
-            rb.add(obs, action, learn_reward, terminal, next_obs, terminated or truncated)
-            obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1
-            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
-            while grad_step < num_updates_due(global_step, args.learning_starts, rr):
-                stats_sum += dqn_update(ens, optimizer, rb.sample(args.batch_size), args.gamma, args.max_grad_norm)
-                stats_count, grad_step = stats_count + 1, grad_step + 1
-            # Target networks: every --target-update-interval env steps (SB3's period; Tables 7-8).
-            if global_step > args.learning_starts and global_step % args.target_update_interval == 0:
-                ens.update_targets(args.tau)
-            if first_update is None and stats_count:
-                first_update = (time.time(), global_step, eval_seconds)
-            elif first_update and global_step == first_update[1] + 100:
-                seconds = time.time() - first_update[0] - (eval_seconds - first_update[2])
-                bar.write(speed_note(seconds / 100, args.total_timesteps - global_step, device, QUICK_RUN))
-            episode_ended = terminated or truncated  # a whole game on Atari, never a lost life
-            if episode_ended:
-                now = time.time()
-                sps = (global_step - last_row_step) / max(now - last_row_time - eval_time, 1e-9)
-                taken = chosen_counts / max(int(chosen_counts.sum()), 1)
-                row = {"global_step": global_step, "grad_step": grad_step, "episodic_return": ep_return,
-                       "episodic_length": ep_length, "SPS": round(sps, 1), "epsilon": round(epsilon, 6),
-                       "oldest": oldest_member(num_resets, N),
-                       **{f"p_select_{k}": float(taken[k]) if chosen_counts.sum() else "" for k in range(N)}}
-                if stats_count:
-                    row.update(zip(["q_loss", "q_value"], (stats_sum / stats_count).mean(dim=1).tolist()))
-                progress.write(row)
-                if writer:
-                    for name, tag in tb_names.items():
-                        if name in row:
-                            writer.add_scalar(tag, row[name], global_step)
-                bar.set_postfix(ret=f"{ep_return:.1f}", resets=num_resets, refresh=False)  # the bar's rate is live
-                stats_sum.zero_()
-                stats_count, eval_time, last_row_time, last_row_step = 0, 0.0, now, global_step
-                chosen_counts.zero_()
-                episode += 1
-                obs, info = env.reset(seed=episode_seed(args.seed, 0, episode))
-                lives, ep_return, ep_length = info.get("lives"), 0.0, 0
-            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
-            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
-            if global_step % args.eval_interval == 0 or global_step == args.total_timesteps:
-                start = time.time()
-                mean, std = evaluate(ens, eval_env, args.eval_episodes, args.eval_epsilon, args.beta, num_resets,
-                                     device, args.seed, global_step)
-                evals.write({"global_step": global_step, "return_mean": mean, "return_std": std})
-                if writer:
-                    writer.add_scalar("eval/episodic_return", mean, global_step)
-                bar.write(f"step {global_step}: eval return {mean:.2f} +- {std:.2f}")
-                eval_time += time.time() - start
-                eval_seconds += time.time() - start
-            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
-            if (episode_ended and args.checkpoint_interval
-                    and global_step // args.checkpoint_interval > checkpointed_at // args.checkpoint_interval):
-                checkpointed_at = global_step
-                save_checkpoint(checkpoint_path, ens, optimizer, rb, {
-                    "global_step": global_step, "grad_step": grad_step, "num_resets": num_resets, "episode": episode,
-                    "stats_sum": stats_sum.cpu(), "stats_count": stats_count, "chosen_counts": chosen_counts,
-                    "checkpointed_at": checkpointed_at,
-                    "rows": {"progress": progress.rows, "evals": evals.rows, "resets": resets.rows}},
-                    args.checkpoint_buffer == "yes")
-            if global_step == args.total_timesteps and args.save_model:
-                save_model(os.path.join(run_dir, "model.pt"), ens, args)
-            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
-            num_resets = reset_due(ens, optimizer, num_resets, global_step, grad_step, rr, args.reset_interval, depth,
-                                   resets, bar.write)
-            bar.update(1)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; logs so far are in {run_dir}", file=sys.stderr)
-        sys.exit(130)
-    finally:
-        bar.close()
-        if writer:
-            writer.close()
-    env.close()
-    eval_env.close()
-    return run_dir
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
+    except FileNotFoundError:
+        run_dir = os.path.dirname(path)
+        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
+                    if checkpoint_interval == 0 else
+                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
+                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
+    except Exception as e:
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    if not isinstance(state, dict) or state.get("script") != script:
+        usage_error(f"{path} was not written by {script}.py")
+    if state["num_members"] != num_members:
+        usage_error(f"{path} holds {state['num_members']} members, the run's config {num_members}")
+    return state
+
+
+class RunLog:
+    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, every row
+    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines printed above it. On
+    --resume each CSV is cut, atomically, to the rows the checkpoint counts (loop.rows, kept here)."""
+
+    def __init__(self, args, device, loop, fields, stats, title, quick_run):
+        self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
+        self.run_dir, self.lock = claim_run_dir(args, device)
+        paths, kept = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}, {}
+        for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
+            try:
+                with open(path, newline="") as f:
+                    kept[name] = f.readlines()[:loop.rows[name] + 1]
+            except OSError as e:
+                usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
+            if len(kept[name]) < loop.rows[name] + 1 or not kept[name][-1].endswith("\n"):
+                usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was cut or "
+                            f"replaced; start the run again in another folder")
+        for name, columns in fields.items():
+            path = paths[name]
+            if args.resume:
+                with open(path + ".tmp", "w", newline="") as f:
+                    f.writelines(kept[name])
+                os.replace(path + ".tmp", path)  # atomic: the whole log or the cut one, never half of it
+            self.files[name] = open(path, "a" if args.resume else "w", newline="")
+            self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
+            if not args.resume:
+                self.writers[name].writeheader()
+                self.files[name].flush()
+        if args.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+        print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
+              file=sys.stderr, flush=True)  # on its own line, before the bar
+        from tqdm import tqdm
+        self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
+                        unit="step", mininterval=1.0)
+        self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
+        self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
+        self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
+
+    def write(self, loop, name, row):
+        self.writers[name].writerow(row)
+        self.files[name].flush()
+        loop.rows[name] += 1
+        for key, value in row.items() if self.tb and name != "resets" else []:
+            if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
+                group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
+                self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
+
+    def rate(self, since, step):
+        """Env steps per second since `since` (time, env step, eval seconds), evaluation time left out."""
+        return (step - since[1]) / max(time.time() - since[0] - (self.eval_seconds - since[2]), 1e-9)
+
+    def episode(self, loop, extra):
+        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen;
+        then the sums start again for the next one."""
+        counts, step = loop.chosen_counts.tolist(), loop.global_step
+        row = {"global_step": step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
+               "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
+               "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
+               **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
+        if loop.stats_count:
+            row.update(zip(self.stats, (loop.stats_sum / loop.stats_count).mean(dim=1).tolist()))
+        self.write(loop, "progress", row)
+        self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
+        self.last_row = (time.time(), step, self.eval_seconds)
+        self.threads.fit()
+        loop.stats_sum.zero_()
+        loop.chosen_counts.zero_()
+        loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
+
+    def evaluation(self, loop, row, seconds):
+        self.write(loop, "evals", {"global_step": loop.global_step, **row})
+        self.eval_seconds += seconds
+        self.bar.write(f"step {loop.global_step}: eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
+
+    def reset(self, loop, member):
+        self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
+        self.bar.write(f"step {loop.global_step}: reset member {member}")
+
+    def step(self, loop):
+        """The bar moves on; 100 env steps after this process's first update, what the rest of the run costs (paper
+        scale on a CPU takes weeks, benchmarks/throughput.py times Table 4's step: then it says what to do)."""
+        self.bar.update(1)
+        if self.first_update is None and loop.grad_step:
+            self.first_update = (time.time(), loop.global_step, self.eval_seconds)
+        elif self.first_update and loop.global_step == self.first_update[1] + 100:
+            rate, left = self.rate(self.first_update, loop.global_step), self.total - loop.global_step
+            hint = f"; paper scale needs a GPU (--cuda), or a quick CPU run: {self.quick_run}"
+            self.bar.write(f"{rate:.1f} env steps/s after the first updates: the remaining {left} steps take about "
+                           f"{left / rate / 3600:.1f} h" + (hint if left / rate > 86400 and self.cpu else ""))
+
+    def close(self):
+        os.close(self.lock)
+        self.bar.close()
+        for f in self.files.values():
+            f.close()
+        if self.tb:
+            self.tb.close()
+
+
+class Threads:
+    """torch's intra-op threads on a CPU, fitted to the cores that other processes leave free (from /proc/stat,
+    less this process's own CPU time). One thread per core, torch's default, spins waiting for a core that another
+    busy process holds: with one busy process on 2 cores a run was 11x slower (docs/speed.md). A count of threads
+    does not change a run's numbers (checked: same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it."""
+
+    def __init__(self, threads):
+        env = os.environ.get("OMP_NUM_THREADS", "")
+        self.fixed = threads or (int(env) if env.isdigit() else 0)
+        self.cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        if self.fixed:
+            torch.set_num_threads(self.fixed)
+        elif os.path.exists("/proc/stat"):
+            self.last = self.read()
+            time.sleep(0.2)
+            self.fit()
+
+    @staticmethod
+    def read():
+        with open("/proc/stat") as f:
+            ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+        own = os.times()
+        return sum(ticks), ticks[3] + ticks[4], own.user + own.system
+
+    def fit(self):
+        if self.fixed or not hasattr(self, "last"):
+            return
+        now, (total, idle, own) = self.read(), self.last
+        self.last, hz, cpus = now, os.sysconf("SC_CLK_TCK"), os.cpu_count() or 1
+        wall = (now[0] - total) / hz / cpus  # seconds since the last reading
+        if wall > 0:
+            others = ((now[0] - total) - (now[1] - idle)) / hz / wall - (now[2] - own) / wall  # cores kept busy
+            threads = max(1, min(self.cores, round(self.cores - others)))
+            if threads != torch.get_num_threads():
+                torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":
