@@ -266,9 +266,11 @@ def test_a_training_step_reads_no_tensor_into_python(script, tmp_path):
     A check that can fail: main's former int(chosen) was one read per step."""
     R = load(script)
     counts = []
+    greedy = ["--start-e", 0, "--end-e", 0] if script == "rde_dqn" else []  # every DQN step acts through the ensemble
     for total in (60, 100):  # 1000-step episodes; one evaluation (of 2 steps) at the end of each run
         with ScalarReads() as reads:
-            R.main(countdown_flags(script, "Long", total, "--reset-interval", 0, "--log-dir", tmp_path / str(total)))
+            R.main(countdown_flags(script, "Long", total, "--reset-interval", 0, *greedy, "--log-dir",
+                                   tmp_path / str(total)))
         counts.append(reads.n)
     assert counts[1] == counts[0]
 
