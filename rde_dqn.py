@@ -392,6 +392,8 @@ def composite_action(ens, obs, beta, num_resets, generator=None):
         p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=q.device)
     else:
         p_select = selection_probs(q[oldest_member(num_resets, ens.num_members), proposals], beta)
+        # A diverged Q's NaN must not reach multinomial (on CUDA: a device assert); RunLog.episode stops the run.
+        p_select = torch.where(p_select.isfinite().all(), p_select, 1 / len(p_select))
     chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen], chosen
 
@@ -972,8 +974,12 @@ class RunLog:
                "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
                "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
                **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
-        if loop.stats_count:
-            row.update(zip(self.stats, (loop.stats_sum / loop.stats_count).mean(dim=1).tolist()))
+        means = (loop.stats_sum / loop.stats_count).tolist() if loop.stats_count else []  # [stats, N]
+        for name, values in zip(self.stats, means):
+            for k, value in enumerate(values):  # read for this row anyway: checked here, no sync of its own
+                if not math.isfinite(value):
+                    self.stop(loop, f"member {k}'s {name} ({value})")
+            row[name] = sum(values) / len(values)
         self.write(loop, "progress", row)
         self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
         self.last_row = (time.time(), step, self.eval_seconds)
@@ -981,6 +987,12 @@ class RunLog:
         loop.stats_sum.zero_()
         loop.chosen_counts.zero_()
         loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
+
+    def stop(self, loop, what):
+        """A value that is not finite ends the run: one line, exit status 1; its logs and last checkpoint stay."""
+        self.bar.close()
+        sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
+                 f"and its last checkpoint are kept in {self.run_dir}")
 
     def evaluation(self, loop, row, seconds):
         self.write(loop, "evals", {"global_step": loop.global_step, **row})

@@ -310,6 +310,8 @@ def composite_action(ens, obs, beta, num_resets, deterministic=False, generator=
     else:
         q = ens.q(obs, proposals, member=oldest_member(num_resets, ens.num_members)).min(dim=0).values
         p_select = selection_probs(q, beta)
+        # A diverged critic's NaN must not reach multinomial (on CUDA: a device assert); RunLog.episode stops the run.
+        p_select = torch.where(p_select.isfinite().all(), p_select, 1 / len(q))
     chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen].squeeze(0), chosen
 
@@ -425,6 +427,8 @@ def main(argv=None):
                                                   args.beta, loop.num_resets)
                 action = action.cpu().numpy()  # the step's one host sync
                 loop.chosen_counts[chosen] += 1
+                if not np.isfinite(action).all():
+                    log.stop(loop, f"the action of member {int(chosen)}")
             # Alg. 1: execute a_t, store the transition in D.
             next_obs, reward, terminated, truncated, _ = env.step(action)
             rb.add(obs, action, reward, next_obs, terminated)
@@ -761,8 +765,12 @@ class RunLog:
                "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
                "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
                **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
-        if loop.stats_count:
-            row.update(zip(self.stats, (loop.stats_sum / loop.stats_count).mean(dim=1).tolist()))
+        means = (loop.stats_sum / loop.stats_count).tolist() if loop.stats_count else []  # [stats, N]
+        for name, values in zip(self.stats, means):
+            for k, value in enumerate(values):  # read for this row anyway: checked here, no sync of its own
+                if not math.isfinite(value):
+                    self.stop(loop, f"member {k}'s {name} ({value})")
+            row[name] = sum(values) / len(values)
         self.write(loop, "progress", row)
         self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
         self.last_row = (time.time(), step, self.eval_seconds)
@@ -770,6 +778,12 @@ class RunLog:
         loop.stats_sum.zero_()
         loop.chosen_counts.zero_()
         loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
+
+    def stop(self, loop, what):
+        """A value that is not finite ends the run: one line, exit status 1; its logs and last checkpoint stay."""
+        self.bar.close()
+        sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
+                 f"and its last checkpoint are kept in {self.run_dir}")
 
     def evaluation(self, loop, row, seconds):
         self.write(loop, "evals", {"global_step": loop.global_step, **row})

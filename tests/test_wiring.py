@@ -275,6 +275,23 @@ def test_a_training_step_reads_no_tensor_into_python(script, tmp_path):
     assert counts[1] == counts[0]
 
 
+# ----------------------------------------------------------------------------- a diverged run
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_diverged_run_stops_in_one_line_naming_step_member_and_quantity_and_keeps_its_logs(script, tmp_path):
+    """--lr 1e30 blows the networks up within a few updates: the run must stop (exit 1) soon after, in one line
+    naming the step, the member and the quantity that is not finite, with its logs and last checkpoint kept."""
+    import re
+    run = str(tmp_path / "run")
+    r = run_cli(script, *tiny(script, "--total-timesteps", 5000, "--eval-interval", 5000, "--checkpoint-interval", 100,
+                              "--lr", "1e30", "--log-dir", run))
+    line = r.stderr.strip().splitlines()[-1]
+    found = re.fullmatch(r"step (\d+): (member \d+'s \w+ \(\S+\)|the action of member \d+) is not finite: the "
+                         r"training diverged \(a smaller --lr\?\); its logs and its last checkpoint are kept in (.+)", line)
+    assert r.returncode == 1 and found and found.group(3) == run, r.stderr
+    assert 200 < int(found.group(1)) < 1000 and "Traceback" not in r.stderr  # learning starts after step 200
+    assert logs(run, "progress.csv") and torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
+
+
 # ----------------------------------------------------------------------------- the command line
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_folder_holding_another_runs_logs_is_refused_unless_overwrite(script, tmp_path):
