@@ -649,7 +649,25 @@ def resumed(p, args, script):
         p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
     if not isinstance(config, dict) or config.get("script") != script:
         p.error(f"--resume {args.resume}: not a run of {script}.py")
-    values = {**vars(p.parse_args([])), **config}
+    defaults = vars(p.parse_args([]))
+    for key in ["env", "seed", "total_timesteps", "num_members", "replay_ratio", "reset_interval"]:  # every run's
+        if key not in config:
+            p.error(f"--resume {args.resume}: its config.json lacks '{key}'; a default would change the run")
+    for action in p._actions:  # every value as its flag would take it
+        value, fits = config.get(action.dest), True
+        if value is None or action.dest == "help":
+            continue
+        if isinstance(action.default, bool) or action.type is None:
+            fits = isinstance(value, bool if isinstance(action.default, bool) else str)
+        else:
+            try:
+                fits = not isinstance(value, bool) and action.type(str(value)) == value
+            except (argparse.ArgumentTypeError, ValueError):
+                fits = False
+        if not fits or (action.choices and value not in action.choices):
+            p.error(f"--resume {args.resume}: its config.json gives {action.dest} as {value!r}, which "
+                    f"{action.option_strings[0]} does not take")
+    values = {**defaults, **config}
     values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
     values.pop("device", None)
     return argparse.Namespace(**values)

@@ -249,3 +249,23 @@ def test_resume_refuses_a_log_shorter_than_its_checkpoint_counts_and_leaves_the_
         open(path, "w").write(whole)
     r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
     assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_resume_refuses_a_config_json_of_wrong_values_or_missing_a_runs_key_in_one_line(script, tmp_path):
+    run_dir = str(tmp_path / "run")
+    load(script).main(TINY[script] + ["--total-timesteps", "500", "--log-dir", run_dir])
+    path = os.path.join(run_dir, "config.json")
+    config = json.load(open(path))
+    for damaged, message in [({**config, "seed": "one"}, "gives seed as 'one', which --seed does not take"),
+                             ({**config, "batch_size": [32]}, "gives batch_size as [32], which --batch-size does"),
+                             ({**config, "env": 3}, "gives env as 3, which --env does not take"),
+                             ({**config, "tensorboard": "no"}, "gives tensorboard as 'no', which --tensorboard"),
+                             ({k: v for k, v in config.items() if k != "seed"}, "lacks 'seed'"),
+                             ([config], "not a run of")]:
+        json.dump(damaged, open(path, "w"))
+        before = folder_digest(run_dir)
+        r = run_cli(script, "--resume", run_dir)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+        assert folder_digest(run_dir) == before
