@@ -16,6 +16,7 @@ import argparse
 import contextlib
 import csv
 import difflib
+import fcntl
 import io
 import json
 import math
@@ -25,6 +26,7 @@ import re
 import sys
 import time
 from fractions import Fraction
+from types import SimpleNamespace
 
 with contextlib.redirect_stderr(io.StringIO()):  # on the safety stack gymnasium loads gymnasium-robotics,
     import gymnasium as gym                      # which prints a notice about Adroit tasks at import
@@ -36,286 +38,72 @@ import torch.nn.functional as F
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def usage_error(message):
-    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
-    Parser(prog=os.path.basename(__file__)).error(message)
-
-
-def integer(text):
-    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
-    try:
-        return int(text)
-    except ValueError:
-        pass
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
-    if not value.is_integer():
-        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
-    return int(value)
-
-
-def ratio(text):
-    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
-    try:
-        return float(Fraction(text))
-    except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
-
-
-def parse_args(argv=None):
+def arguments():
+    """Every flag with its default, Table 9's unless the help says otherwise; parse_args checks them."""
     p = Parser(prog="rde_wcsac.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    g = p.add_argument_group("experiment")
-    g.add_argument("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0",
-                   help=f"a Safety-Gymnasium id (the paper's: {', '.join(PAPER_TASKS)}; needs the safety stack), a "
-                        f"built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id "
-                        f"(cost 0)")
-    g.add_argument("--exp-name", default="rde_wcsac", help="name used in the default run folder")
-    g.add_argument("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
-    g.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=True, help="use CUDA if available")
-    g.add_argument("--torch-deterministic", action=argparse.BooleanOptionalAction, default=True,
-                   help="set torch.backends.cudnn.deterministic")
-    g.add_argument("--total-timesteps", type=integer, default=2_000_000,
-                   help="environment steps (Table 9: 100 epochs of 20000 steps)")
-    g = p.add_argument_group("SAC (defaults: Table 9)")
-    g.add_argument("--learning-starts", type=integer, default=500, help="initial steps of uniform random actions")
-    g.add_argument("--batch-size", type=integer, default=256, help="minibatch size")
-    g.add_argument("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
-    g.add_argument("--gamma", type=float, default=0.99, help="discount factor")
-    g.add_argument("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
-    g.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate of every network and temperature")
-    g.add_argument("--hidden-size", type=integer, default=256, help="units of each of the 2 hidden layers")
-    g.add_argument("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
-    g.add_argument("--entropy-constraint", type=float, default=-1.0,
-                   help="target entropy per action dimension (WCSAC's code: target = this * dim(A))")
-    g = p.add_argument_group("WCSAC (defaults: Table 9)")
-    g.add_argument("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
-    g.add_argument("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
-    g.add_argument("--lambda-init", type=float, default=math.log(2),
-                   help="initial Lagrange multiplier, >= 0 (WCSAC's code: softplus(0) = ln 2)")
-    g.add_argument("--lambda-lr", type=float, default=None,
-                   help="Adam learning rate of the multiplier; None: --lr (Table 9: 'Optimizer (all)')")
-    g = p.add_argument_group("RDE (defaults: Table 9)")
-    g.add_argument("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
-    g.add_argument("--replay-ratio", type=ratio, default=1.0,
-                   help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g.add_argument("--reset-interval", type=integer, default=400_000,
-                   help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
-    g.add_argument("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2 and Eq. 3")
+    on_off = argparse.BooleanOptionalAction
+    g = p.add_argument_group("experiment").add_argument
+    g("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0",
+      help=f"a Safety-Gymnasium id (the paper's: {', '.join(PAPER_TASKS)}; needs the safety stack), a built-in "
+           f"speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id (cost 0)")
+    g("--exp-name", default="rde_wcsac", help="name used in the default run folder")
+    g("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
+    g("--cuda", action=on_off, default=True, help="use CUDA if available")
+    g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
+    g("--total-timesteps", type=integer, default=2_000_000, help="environment steps (Table 9: 100 epochs of 20000)")
+    g = p.add_argument_group("SAC (defaults: Table 9)").add_argument
+    g("--learning-starts", type=integer, default=500, help="initial steps of uniform random actions")
+    g("--batch-size", type=integer, default=256, help="minibatch size")
+    g("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
+    g("--gamma", type=float, default=0.99, help="discount factor")
+    g("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
+    g("--lr", type=float, default=1e-3, help="Adam learning rate of every network and temperature")
+    g("--hidden-size", type=integer, default=256, help="units of each of the 2 hidden layers")
+    g("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
+    g("--entropy-constraint", type=float, default=-1.0,
+      help="target entropy per action dimension (WCSAC's code: target = this * dim(A))")
+    g = p.add_argument_group("WCSAC (defaults: Table 9)").add_argument
+    g("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
+    g("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
+    g("--lambda-init", type=float, default=math.log(2),
+      help="initial Lagrange multiplier, >= 0 (WCSAC's code: softplus(0) = ln 2)")
+    g("--lambda-lr", type=float, default=None,
+      help="Adam learning rate of the multiplier; None: --lr (Table 9: 'Optimizer (all)')")
+    g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
+    g("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
+    g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=integer, default=400_000,
+      help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
+    g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2 and Eq. 3")
     # The paper does not give kappa. 0.5 weighs return and cost alike: where both critics prefer the
     # same proposal it is taken almost surely (beta = 50), where they disagree it is a fair coin.
-    g.add_argument("--kappa", type=float, default=0.5,
-                   help="mixing coefficient of p_safe (Sec. 5): 1 = reward only (Eq. 2), 0 = cost only (Eq. 3)")
-    g = p.add_argument_group("evaluation and logging")
-    g.add_argument("--eval-interval", type=integer, default=20_000,
-                   help="environment steps between evaluations (Table 9: one epoch)")
-    g.add_argument("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
-    g.add_argument("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
-    g.add_argument("--overwrite", action="store_true",
-                   help="replace the logs of another run in --log-dir (without it such a folder is refused)")
-    g.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=False,
-                   help="also write TensorBoard scalars (needs: pip install tensorboard)")
-    g.add_argument("--progress-bar", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
-    g.add_argument("--save-model", action=argparse.BooleanOptionalAction, default=False,
-                   help="write the final weights to <log-dir>/model.pt")
-    g = p.add_argument_group("checkpoints")
-    g.add_argument("--checkpoint-interval", type=integer, default=100_000,
-                   help="env steps between checkpoints, each written at the next episode end; 0 = none")
-    g.add_argument("--checkpoint-buffer", choices=["yes", "no"], default="yes",
-                   help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, "
-                        "which changes the algorithm)")
-    g.add_argument("--resume", metavar="RUN_DIR", default=None,
-                   help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and "
-                        "--progress-bar may differ)")
-    args = p.parse_args(argv)
-    if args.resume:
-        try:
-            with open(os.path.join(args.resume, "config.json")) as f:
-                config = json.load(f)
-        except (OSError, ValueError) as e:
-            p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
-        if config.get("script") != "rde_wcsac":
-            p.error(f"--resume {args.resume}: not a run of rde_wcsac.py")
-        config.pop("device", None)
-        # flags newer than the run take their defaults
-        args = argparse.Namespace(**{**vars(p.parse_args([])), **config, "resume": args.resume, "cuda": args.cuda,
-                                     "progress_bar": args.progress_bar})
-
-    positive = ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
-                "eval_episodes"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.replay_ratio > 0:
-        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
-        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.alpha_init > 0):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
-    if args.lambda_lr is None:
-        args.lambda_lr = args.lr
-    if not (args.lr > 0 and args.lambda_lr > 0):
-        p.error(f"--lr and --lambda-lr must be > 0, got {args.lr} and {args.lambda_lr}")
-    if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
-        p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
-    if not (args.cost_limit >= 0 and args.lambda_init >= 0):
-        p.error("need --cost-limit >= 0 and --lambda-init >= 0")
-    args.env_id = resolve_env_id(args.env, p.error)
-    args.script = "rde_wcsac"
-    args.method = method_name("WCSAC", args.num_members, args.reset_interval)
-    if args.tensorboard:
-        try:
-            import torch.utils.tensorboard  # noqa: F401
-        except ImportError:
-            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
-    return args
-
-
-def method_name(base, num_members, reset_interval):
-    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
-    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
-    if num_members == 1:
-        return f"SR+{base}" if reset_interval > 0 else base
-    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
-
-
-# ---------------------------------------------------------------------------------------------
-# Environments. The paper's tasks are Safety Gym's (Sec. 5, Table 9), as Safety-Gymnasium ids, made with
-# safety_gymnasium.make (gym.make's checker rejects their 6-tuple step). The package pins gymnasium 0.28.1
-# and mujoco 2.3.3 and needs Python 3.10: it lives in an environment of its own (setup_safety.sh). Built in
-# for the main stack, and named so that no Safety-Gymnasium id can mean them: speed-limit tasks on
-# gymnasium's MuJoCo tasks (cost 1 in a step whose speed exceeds the threshold of Safety-Gymnasium's
-# velocity task). Every step reports info["cost"].
-# ---------------------------------------------------------------------------------------------
-PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
-# Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
-SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"
-                                 r"FadingHard)[0-2](Vision|Debug)?-v0|Safety(Ant|HalfCheetah|Hopper|Humanoid|Swimmer|"
-                                 r"Walker2d)Velocity-v[01]")
-SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnasium's v1 velocity task, the speed)
-    "HalfCheetahSpeedLimit": ("HalfCheetah", 3.2096, "forward"),
-    "HopperSpeedLimit": ("Hopper", 0.7402, "forward"),
-    "Walker2dSpeedLimit": ("Walker2d", 2.3415, "forward"),
-    "AntSpeedLimit": ("Ant", 2.6222, "planar"),
-    "PendulumSpeedLimit": ("Pendulum", 4.0, "angular"),  # ours: a quick test task
-}
-SETUP_SAFETY = "bash setup_safety.sh, then run with .venv-safety/bin/python"
-RENAMED = {f"Safety{task}Velocity": f"{task}SpeedLimit" for task in ["HalfCheetah", "Hopper", "Walker2d", "Ant",
-                                                                      "Pendulum"]}  # the built-in tasks' old names
-
-
-def did_you_mean(name, candidates):
-    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
-    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
-
-
-def velocity_cost(kind, threshold, obs, info):
-    """1.0 in a step whose speed exceeds the threshold, else 0.0: the forward velocity (signed, as
-    Safety-Gymnasium's: running backwards costs nothing), Ant's planar speed, Pendulum's |theta_dot|."""
-    if kind == "forward":
-        speed = info["x_velocity"]
-    elif kind == "planar":
-        speed = math.hypot(info["x_velocity"], info["y_velocity"])
-    else:
-        speed = abs(float(obs[2]))  # Pendulum's observation is (cos theta, sin theta, theta_dot)
-    return float(speed > threshold)
-
-
-class VelocityCost(gym.Wrapper):
-    def __init__(self, env, threshold, kind):
-        super().__init__(env)
-        self.threshold, self.kind = threshold, kind
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info, "cost": velocity_cost(self.kind, self.threshold, obs, info)}
-
-
-class SafetyGymnasiumStep(gym.Wrapper):
-    """safety_gymnasium's step returns (obs, reward, cost, terminated, truncated, info); ours has five."""
-
-    def step(self, action):
-        obs, reward, cost, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info, "cost": float(cost)}
-
-
-def safety_registry():
-    """The ids safety_gymnasium.make knows, or None where the package is not installed."""
-    try:
-        import safety_gymnasium  # noqa: F401
-        from safety_gymnasium.utils.registration import safe_registry
-    except ImportError:
-        return None
-    return safe_registry
-
-
-def speed_limit_task(name):
-    """The gymnasium id under a speed-limit task: MuJoCo v5 on gymnasium 1.x, v4 on 0.28 (the safety stack)."""
-    task = SPEED_LIMIT_TASKS[name][0]
-    return next(i for i in (f"{task}-v5", f"{task}-v4", f"{task}-v1") if i in gym.registry)
-
-
-def resolve_env_id(name, error):
-    if name in SPEED_LIMIT_TASKS:
-        return name
-    safe = safety_registry()
-    if safe is not None and name in safe:
-        import safety_gymnasium
-        env, kind = safety_gymnasium.make(name), "safety_gymnasium:"
-    elif name.startswith("Safety") and safe is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
-        error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10, gymnasium 0.28.1): "
-              f"{SETUP_SAFETY}; built in here: {', '.join(SPEED_LIMIT_TASKS)}")
-    elif name in gym.registry and not name.startswith("Safety"):
-        try:
-            env, kind = gym.make(name), ""
-        except Exception as e:  # e.g. an optional dependency of that environment is missing
-            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-    elif name in RENAMED:
-        error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
-              f"{name}-v1) can be taken for it")
-    else:
-        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe or []),
-                 *(i for i in gym.registry if not i.startswith("Safety"))]
-        error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
-              f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
-              f"gymnasium id with continuous actions")
-    space = env.action_space
-    env.close()
-    if not isinstance(space, gym.spaces.Box):
-        error(f"{name} has no continuous action space; SAC needs one")
-    return kind + name
-
-
-def make_env(env_id):
-    if env_id in SPEED_LIMIT_TASKS:
-        _, threshold, kind = SPEED_LIMIT_TASKS[env_id]
-        env = VelocityCost(gym.make(speed_limit_task(env_id)), threshold, kind)
-    elif env_id.startswith("safety_gymnasium:"):
-        import safety_gymnasium
-        env = SafetyGymnasiumStep(safety_gymnasium.make(env_id[len("safety_gymnasium:"):]))
-    else:
-        env = gym.make(env_id)  # no cost in info: cost 0
-    return gym.wrappers.FlattenObservation(env)
-
-
-def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
-    return int(np.random.SeedSequence(keys).generate_state(1)[0])
+    g("--kappa", type=float, default=0.5,
+      help="mixing coefficient of p_safe (Sec. 5): 1 = reward only (Eq. 2), 0 = cost only (Eq. 3)")
+    g = p.add_argument_group("evaluation, logging and checkpoints (ours, but the evaluation's epoch)").add_argument
+    g("--eval-interval", type=integer, default=20_000, help="environment steps between evaluations (Table 9: epoch)")
+    g("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
+    g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
+    g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
+    g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
+    g("--progress-bar", action=on_off, default=True, help="show a progress bar")
+    g("--threads", type=integer, default=0, help="torch's CPU threads; 0: as many as the cores other processes "
+      "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
+    g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
+    g("--checkpoint-interval", type=integer, default=100_000,
+      help="env steps between checkpoints, each written at the next episode end; 0 = none")
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes",
+      help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, which changes "
+           "the algorithm)")
+    g("--resume", metavar="RUN_DIR", default=None,
+      help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and --progress-bar "
+           "may differ)")
+    return p
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks, batched over the ensemble: weights [N, (2,) in, out], one matmul per layer for all
 # members. Every member's parameters are drawn by `init_member`, so a reset re-draws one slice.
-# ---------------------------------------------------------------------------------------------
 class EnsembleLinear(nn.Module):
     """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dims."""
 
@@ -358,8 +146,9 @@ def cvar_weight(risk_level):
 
 
 class Ensemble(nn.Module):
-    """N WCSAC agents: tanh-Gaussian actors, twin reward critics with targets, safety critics (a mean
-    net Q_c and a variance net V_c, WCSAC's two nets) with targets, temperatures and multipliers."""
+    """N WCSAC agents: tanh-Gaussian actors, twin reward critics with targets, safety critics (WCSAC's two nets,
+    the mean Q_c and the variance V_c of the discounted cost, stacked as the twins are) with targets, entropy
+    temperatures and Lagrange multipliers."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
                  risk_level):
@@ -404,22 +193,24 @@ class Ensemble(nn.Module):
         y = torch.tanh(x)
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
                     - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)).sum(-1)  # tanh change of variables
-        return y * self.action_scale + self.action_bias, log_prob, torch.tanh(mean) * self.action_scale + self.action_bias
+        scale, bias = self.action_scale, self.action_bias
+        return y * scale + bias, log_prob, torch.tanh(mean) * scale + bias
+
+    @staticmethod
+    def pairs(obs, action):
+        """The critics' input from obs [B, obs] and actions [B, A] or [N, B, A] (one per member, then
+        [N, 1, B, in]: both twins see the member's own actions)."""
+        x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
+        return x.unsqueeze(1) if x.dim() == 3 else x
 
     def q(self, obs, action, target=False, member=None):
-        """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A] (one per member).
-        With `member`, only that member's critic scores actions [B, A]: result [2, B]."""
-        x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
-        if x.dim() == 3:
-            x = x.unsqueeze(1)  # [N, 1, B, in]: both twins see the member's own actions
-        return forward_mlp(self.critic_target if target else self.critic, x, member).squeeze(-1)
+        """Twin Q-values [N, 2, B]; with `member`, only that member's critic scores actions [B, A]: [2, B]."""
+        return forward_mlp(self.critic_target if target else self.critic, self.pairs(obs, action), member).squeeze(-1)
 
     def qc(self, obs, action, target=False, member=None):
         """Mean Q_c and variance V_c of the discounted cost, each [N, B] ([B] with `member`), as `q`."""
-        x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
-        if x.dim() == 3:
-            x = x.unsqueeze(1)
-        mean, var = forward_mlp(self.safety_target if target else self.safety, x, member).squeeze(-1).unbind(-2)
+        out = forward_mlp(self.safety_target if target else self.safety, self.pairs(obs, action), member)
+        mean, var = out.squeeze(-1).unbind(-2)
         # WCSAC clamps softplus(.) to [1e-8, 1e8]; adding the floor instead keeps the gradient alive below it.
         return mean, (F.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
 
@@ -435,10 +226,9 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """Adam (as torch.optim.Adam) over parameters whose dim 0 is the member, with a bias-correction step
-    count per member of every parameter, so that `reset_member` can make one member's state (in all or
-    some parameters) a fresh Adam's. One pass of torch._foreach_* ops updates all parameters; the bias
-    corrections of all parameters and members are computed together, once per step."""
+    """torch.optim.Adam over parameters whose dim 0 is the member, with a bias-correction step count per member of
+    every parameter, so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's.
+    One pass of torch._foreach_* ops updates all parameters and members."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -448,23 +238,21 @@ class EnsembleAdam(torch.optim.Optimizer):
         for group in self.param_groups:
             (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
             params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
             for p in params:
                 if not self.state[p]:
                     self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
                                          exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
-            states = [self.state[p] for p in params]
-            grads, steps = [p.grad for p in params], [s["step"] for s in states]
+            if not params:
+                continue
+            states, per_member = [self.state[p] for p in params], [(-1,) + (1,) * (p.dim() - 1) for p in params]
             exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            torch._foreach_add_(steps, 1)
-            step = torch.stack(steps)  # [params, N], float64: exact counts, as torch's Python floats
+            torch._foreach_add_([s["step"] for s in states], 1)
+            step = torch.stack([s["step"] for s in states])  # [params, N], float64: exact counts, as torch's
             step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
             bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
-            per_member = [(-1,) + (1,) * (p.dim() - 1) for p in params]
-            torch._foreach_lerp_(exp_avg, grads, 1 - beta1)
+            torch._foreach_lerp_(exp_avg, [p.grad for p in params], 1 - beta1)
             torch._foreach_mul_(exp_avg_sq, beta2)
-            torch._foreach_addcmul_(exp_avg_sq, grads, grads, value=1 - beta2)
+            torch._foreach_addcmul_(exp_avg_sq, [p.grad for p in params], [p.grad for p in params], value=1 - beta2)
             # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
             denom = torch._foreach_sqrt(exp_avg_sq)
             torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
@@ -472,9 +260,7 @@ class EnsembleAdam(torch.optim.Optimizer):
             torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
             torch._foreach_addcdiv_(params, exp_avg, denom)
 
-    # torch wraps an optimizer's step() for its profiler and step hooks, which cost about 0.1 ms a call on a CPU (a
-    # third of a small network's whole step); we use neither, and mark the step as wrapped so that it stays bare.
-    step.hooked = True
+    step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
 
     @torch.no_grad()
     def reset_member(self, k, params=None):
@@ -484,12 +270,10 @@ class EnsembleAdam(torch.optim.Optimizer):
                 value[k] = 0
 
     def load_state_dict(self, state_dict):
-        """torch's, then every state tensor onto its parameter's device: torch leaves 'step' where it was
-        loaded (a checkpoint is loaded on the CPU), and a CUDA run's next step would mix devices."""
+        """torch's, then every state tensor onto its parameter's device (torch leaves 'step' where it was loaded)."""
         super().load_state_dict(state_dict)
         for p, state in self.state.items():
-            for key, value in state.items():
-                state[key] = value.to(p.device)
+            state.update({key: value.to(p.device) for key, value in state.items()})
 
 
 def make_optimizers(ens, lr, lambda_lr):
@@ -501,7 +285,6 @@ def make_optimizers(ens, lr, lambda_lr):
 # ---------------------------------------------------------------------------------------------
 # Replay buffer: one row per transition (obs, action, reward, cost, next_obs, terminated), kept on
 # the training device, so that sampling a minibatch costs no host-device copy.
-# ---------------------------------------------------------------------------------------------
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, 1, obs_dim, 1]
@@ -511,8 +294,7 @@ class ReplayBuffer:
     def add(self, obs, action, reward, cost, next_obs, terminated):
         row = np.concatenate([obs, action, [reward, cost], next_obs, [float(terminated)]]).astype(np.float32)
         self.data[self.pos] = torch.from_numpy(row)
-        self.pos = (self.pos + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.pos, self.size = (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def sample(self, batch_size):
         idx = torch.randint(0, self.size, (batch_size,), device=self.data.device)
@@ -523,7 +305,6 @@ class ReplayBuffer:
 # ---------------------------------------------------------------------------------------------
 # RDE: the schedule of Alg. 1, the selection of Eq. 2 and Eq. 3 and the reset of one member (Sec. 3,
 # Sec. 5). Pure functions of their arguments; rde_sac.py and rde_dqn.py carry the same copies.
-# ---------------------------------------------------------------------------------------------
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|).
 
@@ -577,9 +358,8 @@ def oldest_member(num_resets, num_members):
 
 
 def reset_member(ens, optimizers, k):
-    """Alg. 1, 'Reset theta_k': member k becomes as freshly built, networks, safety critic, targets,
-    temperature, multiplier and optimizer state (Adam's moments and step count) included; no other
-    member changes."""
+    """Alg. 1, 'Reset theta_k': member k becomes as freshly built, networks, safety critic, targets, temperature,
+    multiplier and optimizer state (Adam's moments and step count) included; no other member changes."""
     ens.init_member(k)
     for opt in optimizers.values():
         opt.reset_member(k)
@@ -598,6 +378,8 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, gen
         oldest = oldest_member(num_resets, ens.num_members)
         q = ens.q(obs, proposals, member=oldest).min(dim=0).values
         p_select = safe_selection_probs(q, ens.cvar(obs, proposals, member=oldest), beta, kappa)
+        # A diverged critic's NaN must not reach multinomial (on CUDA: a device assert); RunLog.episode stops the run.
+        p_select = torch.where(p_select.isfinite().all(), p_select, 1 / len(q))
     chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen].squeeze(0), chosen
 
@@ -605,7 +387,6 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, gen
 # ---------------------------------------------------------------------------------------------
 # WCSAC's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N').
 # Every loss is [N] (one per member); shapes are [N, B] throughout, never [B, B].
-# ---------------------------------------------------------------------------------------------
 def cost_budget(cost_limit, gamma, episode_length):
     """Per-step discounted budget d of WCSAC's code (from Safety Starter Agents' SAC-Lagrangian):
     d = cost_limit * (1 - gamma^T) / (1 - gamma) / T, the discounted sum of the episode's limit spread
@@ -660,8 +441,7 @@ def actor_alpha_loss(ens, obs, target_entropy):
     ens.critic.requires_grad_(True)
     ens.safety.requires_grad_(True)
     alpha = ens.log_alpha.exp().detach().unsqueeze(-1)
-    lam = ens.lagrange.detach().unsqueeze(-1)
-    actor_loss = (alpha * log_prob - q + lam * cvar).mean(dim=-1)
+    actor_loss = (alpha * log_prob - q + ens.lagrange.detach().unsqueeze(-1) * cvar).mean(dim=-1)
     alpha_loss = -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1)
     return actor_loss, alpha_loss
 
@@ -685,8 +465,11 @@ def multiplier_step(ens, optimizer, cvar, budget):
         ens.lagrange.clamp_(min=0.0)
 
 
+STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
+
+
 def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
-    """One gradient step of every member. Returns detached per-member stats (no host sync)."""
+    """One gradient step of every member. Returns detached per-member STATS [6, N] (no host sync)."""
     qf_loss, qf_value, qc_loss, cvar = critic_loss(ens, batch, gamma)
     optimizers["critic"].zero_grad(set_to_none=True)
     optimizers["safety"].zero_grad(set_to_none=True)
@@ -699,7 +482,7 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
     (actor_loss.sum() + alpha_loss.sum()).backward()
     optimizers["actor"].step()
     optimizers["alpha"].step()
-    multiplier_step(ens, optimizers["lambda"], cvar, budget)
+    multiplier_step(ens, optimizers["lambda"], cvar, budget)  # on the CVaR before the critic step: WCSAC's one graph
     ens.update_targets(tau)  # target update period 1 (Table 9)
     return torch.stack([qf_loss, qf_value, actor_loss, alpha_loss, qc_loss, cvar.mean(dim=-1)]).detach()
 
@@ -708,7 +491,7 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
 def evaluate(ens, env, episodes, beta, kappa, num_resets, device, seed, global_step):
     """The composite agent with mean actions, proposals sampled from p_safe as in training. Its random
     draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
-    evaluates never changes the training run."""
+    evaluates never changes the training run. Returns the evaluation row."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns, costs = [], []
     for i in range(episodes):
@@ -721,39 +504,265 @@ def evaluate(ens, env, episodes, beta, kappa, num_resets, device, seed, global_s
             ret, cost, done = ret + float(reward), cost + float(info.get("cost", 0.0)), terminated or truncated
         returns.append(ret)
         costs.append(cost)
-    return float(np.mean(returns)), float(np.std(returns)), float(np.mean(costs)), float(np.std(costs))
+    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "cost_mean": float(np.mean(costs)), "cost_std": float(np.std(costs))}
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging and checkpoints. CSV rows are flushed as written; a checkpoint is written to a temporary
-# file and renamed, so an interrupted run keeps its logs and its last complete checkpoint.
+# Algorithm 1. The edges it calls (arguments, environments, the run folder, logs, checkpoints) follow it.
+def main(argv=None):
+    args = parse_args(argv)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    env, eval_env = make_env(args.env_id), make_env(args.env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    N, rr = args.num_members, exact_ratio(args.replay_ratio)
+    # T of the budget conversion: the time limit (1000 in Safety Gym and the MuJoCo tasks).
+    args.episode_length = (env.spec.max_episode_steps if env.spec else None) or 1000
+    args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
+    args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
+    # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
+    ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
+                   args.alpha_init, args.lambda_init, args.risk_level).to(device)
+    optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
+    loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
+                           ep_cost=0.0, cumulative_cost=0.0, stats_sum=torch.zeros(len(STATS), N, device=device),
+                           stats_count=0, chosen_counts=torch.zeros(N, dtype=torch.long, device=device),
+                           checkpointed_at=0, rows={"progress": 0, "evals": 0, "resets": 0})
+    if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
+        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb,
+                               args.checkpoint_interval, device)
+    log = RunLog(args, device, loop, {
+        "progress": ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
+                     "episodic_length", "SPS", *STATS, "oldest", *[f"alpha_{k}" for k in range(N)],
+                     *[f"lambda_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
+        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std"],
+        "resets": ["global_step", "grad_step", "member"]},
+        STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
+               f"budget d={args.cost_budget:.4f}/step, device={device}",
+        "--total-timesteps 200000 --reset-interval 40000")
+    checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
+    try:
+        reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
+        obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+        while loop.global_step < args.total_timesteps:
+            loop.global_step += 1
+            t = loop.global_step
+            # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_safe (Sec. 5).
+            if t <= args.learning_starts:
+                action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+            else:
+                action, chosen = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device),
+                                                  args.beta, args.kappa, loop.num_resets)
+                action = action.cpu().numpy()  # the step's one host sync
+                loop.chosen_counts[chosen] += 1
+                if not np.isfinite(action).all():
+                    log.stop(loop, f"the action of member {int(chosen)}")
+            # Alg. 1: execute a_t, store the transition (with its cost) in D.
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            cost = float(info.get("cost", 0.0))
+            rb.add(obs, action, reward, cost, next_obs, terminated)
+            obs, loop.ep_return, loop.ep_length = next_obs, loop.ep_return + float(reward), loop.ep_length + 1
+            loop.ep_cost, loop.cumulative_cost = loop.ep_cost + cost, loop.cumulative_cost + cost
+            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
+            while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
+                loop.stats_sum += wcsac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
+                                               args.target_entropy, args.cost_budget)
+                loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
+            if terminated or truncated:
+                alpha, lam = ens.log_alpha.detach().exp().tolist(), ens.lagrange.detach().tolist()
+                log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost,
+                                   **{f"alpha_{k}": a for k, a in enumerate(alpha)},
+                                   **{f"lambda_{k}": v for k, v in enumerate(lam)}})
+                loop.episode, loop.ep_cost = loop.episode + 1, 0.0
+                obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
+            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
+            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
+            if t % args.eval_interval == 0 or t == args.total_timesteps:
+                start = time.time()
+                log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.beta, args.kappa,
+                                              loop.num_resets, device, args.seed, t), time.time() - start)
+            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
+            if ((terminated or truncated) and args.checkpoint_interval
+                    and t // args.checkpoint_interval > loop.checkpointed_at // args.checkpoint_interval):
+                loop.checkpointed_at = t
+                save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
+            if t == args.total_timesteps and args.save_model:
+                save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
+            reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
+            log.step(loop)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
+        sys.exit(130)
+    finally:
+        log.close()
+    env.close()
+    eval_env.close()
+    return log.run_dir
+
+
+def reset_due(ens, optimizers, loop, reset_interval, rr, log):
+    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
+    while loop.num_resets < num_resets_due(loop.global_step, reset_interval, ens.num_members, rr):
+        k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
+        reset_member(ens, optimizers, k)
+        loop.num_resets += 1
+        log.reset(loop, k)
+
+
 # ---------------------------------------------------------------------------------------------
-class CSVLog:
-    """A CSV file written row by row. With `keep`, an existing file is cut to its first `keep` rows
-    (those before the checkpoint a run resumes from) and continued."""
+# The edges: arguments, environments, the run folder, logs and checkpoints.
+def parse_args(argv=None):
+    """The command line (or, with --resume, the run's config.json), every value checked: one line, exit 2."""
+    p = arguments()
+    args = p.parse_args(argv)
+    if args.resume:
+        args = resumed(p, args, "rde_wcsac")
+    for name in ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
+                 "eval_episodes"]:
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.replay_ratio > 0:
+        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
+    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
+        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
+    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and 0 < args.alpha_init < math.inf):
+        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
+    args.lambda_lr = args.lr if args.lambda_lr is None else args.lambda_lr
+    if not (0 < args.lr < math.inf and 0 < args.lambda_lr < math.inf and math.isfinite(args.beta)):
+        p.error(f"--lr and --lambda-lr must be > 0 (finite, as --beta), got {args.lr}, {args.lambda_lr}, {args.beta}")
+    if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
+        p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
+    if not (args.cost_limit >= 0 and 0 <= args.lambda_init < math.inf):
+        p.error("need --cost-limit >= 0 and --lambda-init >= 0")
+    if args.threads < 0:
+        p.error(f"--threads must be >= 0, got {args.threads}")
+    if not 0 <= args.seed < 2**32:
+        p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
+    args.env_id = resolve_env_id(args.env, p.error)
+    args.script, args.method = "rde_wcsac", method_name("WCSAC", args.num_members, args.reset_interval)
+    if args.tensorboard:
+        try:
+            import torch.utils.tensorboard  # noqa: F401
+        except ImportError:
+            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
+    return args
 
-    def __init__(self, path, fields, keep=None):
-        if keep is not None:
-            with open(path, newline="") as f:
-                lines = f.readlines()[:keep + 1]
-            with open(path, "w", newline="") as f:
-                f.writelines(lines)
-        self.file = open(path, "a" if keep is not None else "w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        self.rows = keep or 0
-        if keep is None:
-            self.writer.writeheader()
-            self.file.flush()
 
-    def write(self, row):
-        self.writer.writerow(row)
-        self.file.flush()
-        self.rows += 1
+# The paper's tasks are Safety Gym's (Sec. 5, Table 9), as Safety-Gymnasium ids, made with safety_gymnasium.make
+# (gym.make's checker rejects their 6-tuple step). The package pins gymnasium 0.28.1 and mujoco 2.3.3 and needs
+# Python 3.10: it lives in an environment of its own (setup_safety.sh). Built in for the main stack, and named so
+# that no Safety-Gymnasium id can mean them: speed-limit tasks on gymnasium's MuJoCo tasks (cost 1 in a step whose
+# speed exceeds the threshold of Safety-Gymnasium's velocity task). Every step reports info["cost"].
+PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
+# Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
+SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"
+                                 r"FadingHard)[0-2](Vision|Debug)?-v0|Safety(Ant|HalfCheetah|Hopper|Humanoid|Swimmer|"
+                                 r"Walker2d)Velocity-v[01]")
+SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnasium's v1 velocity task, the speed)
+    "HalfCheetahSpeedLimit": ("HalfCheetah", 3.2096, "forward"), "HopperSpeedLimit": ("Hopper", 0.7402, "forward"),
+    "Walker2dSpeedLimit": ("Walker2d", 2.3415, "forward"), "AntSpeedLimit": ("Ant", 2.6222, "planar"),
+    "PendulumSpeedLimit": ("Pendulum", 4.0, "angular")}  # Pendulum: ours, a quick test task
+RENAMED = {f"Safety{task}Velocity": f"{task}SpeedLimit" for task in ["HalfCheetah", "Hopper", "Walker2d", "Ant",
+                                                                      "Pendulum"]}  # the built-in tasks' old names
+
+
+def velocity_cost(kind, threshold, obs, info):
+    """1.0 in a step whose speed exceeds the threshold, else 0.0: the forward velocity (signed, as
+    Safety-Gymnasium's: running backwards costs nothing), Ant's planar speed, Pendulum's |theta_dot|."""
+    if kind == "forward":
+        speed = info["x_velocity"]
+    elif kind == "planar":
+        speed = math.hypot(info["x_velocity"], info["y_velocity"])
+    else:
+        speed = abs(float(obs[2]))  # Pendulum's observation is (cos theta, sin theta, theta_dot)
+    return float(speed > threshold)
+
+
+class VelocityCost(gym.Wrapper):
+    def __init__(self, env, threshold, kind):
+        super().__init__(env)
+        self.threshold, self.kind = threshold, kind
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, "cost": velocity_cost(self.kind, self.threshold, obs, info)}
+
+
+class SafetyGymnasiumStep(gym.Wrapper):
+    """safety_gymnasium's step returns (obs, reward, cost, terminated, truncated, info); ours has five."""
+
+    def step(self, action):
+        obs, reward, cost, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, "cost": float(cost)}
+
+
+def resolve_env_id(name, error):
+    """What make_env takes: a speed-limit task's name, 'safety_gymnasium:<id>' for a Safety-Gymnasium task, or a
+    gymnasium id with continuous actions; anything else is one line through `error`."""
+    if name in SPEED_LIMIT_TASKS:
+        return name
+    try:
+        import safety_gymnasium
+        from safety_gymnasium.utils.registration import safe_registry
+    except ImportError:
+        safe_registry = None  # the main stack
+    if safe_registry is not None and name in safe_registry:
+        env, kind = safety_gymnasium.make(name), "safety_gymnasium:"
+    elif name.startswith("Safety") and safe_registry is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
+        error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10, gymnasium 0.28.1): "
+              f"bash setup_safety.sh, then run with .venv-safety/bin/python; built in here: "
+              f"{', '.join(SPEED_LIMIT_TASKS)}")
+    elif name in gym.registry and not name.startswith("Safety"):
+        try:
+            env, kind = gym.make(name), ""
+        except Exception as e:  # e.g. an optional dependency of that environment is missing
+            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+    elif name in RENAMED:
+        error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
+              f"{name}-v1) can be taken for it")
+    else:
+        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe_registry or []),
+                 *(i for i in gym.registry if not i.startswith("Safety"))]
+        error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
+              f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
+              f"gymnasium id with continuous actions")
+    space = env.action_space
+    env.close()
+    if not isinstance(space, gym.spaces.Box):
+        error(f"{name} has no continuous action space; SAC needs one")
+    return kind + name
+
+
+def make_env(env_id):
+    if env_id in SPEED_LIMIT_TASKS:  # on MuJoCo v5 on gymnasium 1.x, v4 on 0.28 (the safety stack); Pendulum-v1
+        task, threshold, kind = SPEED_LIMIT_TASKS[env_id]
+        task = next(i for i in (f"{task}-v5", f"{task}-v4", f"{task}-v1") if i in gym.registry)
+        env = VelocityCost(gym.make(task), threshold, kind)
+    elif env_id.startswith("safety_gymnasium:"):
+        import safety_gymnasium
+        env = SafetyGymnasiumStep(safety_gymnasium.make(env_id[len("safety_gymnasium:"):]))
+    else:
+        env = gym.make(env_id)  # no cost in info: cost 0
+    return gym.wrappers.FlattenObservation(env)
+
+
+def episode_seed(*keys):
+    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
+    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
 def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
+    """The whole run state, written to a temporary file and renamed: the previous checkpoint stays whole until
+    this one is."""
     state = {"script": "rde_wcsac", "num_members": ens.num_members, "ensemble": ens.state_dict(),
-             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": loop,
+             "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                      "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
              # a copy of the filled rows: a slice would be saved with the whole capacity behind it
@@ -762,26 +771,13 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)  # atomic: the previous checkpoint stays whole until this one is
+    os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval):
+def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, device):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
-    except FileNotFoundError:
-        run_dir = os.path.dirname(path)
-        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
-                    if checkpoint_interval == 0 else
-                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
-                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != "rde_wcsac":
-        usage_error(f"{path} was not written by rde_wcsac.py")
-    if state["num_members"] != ens.num_members:
-        usage_error(f"{path} holds {state['num_members']} members, the run's config {ens.num_members}")
+    state = read_checkpoint(path, "rde_wcsac", ens.num_members, checkpoint_interval)
     try:
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
@@ -796,23 +792,7 @@ def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval):
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
-    return state["loop"]
-
-
-RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
-
-
-def claim_run_dir(run_dir, overwrite):
-    """Never lose a run: a folder that holds another run's logs is refused (one line), unless --overwrite,
-    which removes those logs first. Called before anything is written."""
-    found = sorted(f for f in (os.listdir(run_dir) if os.path.isdir(run_dir) else [])
-                   if f in RUN_FILES or f.startswith("events.out.tfevents."))
-    if found and not overwrite:
-        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
-                    f"--resume {run_dir} to continue that run, or --overwrite to replace it")
-    for f in found:
-        os.remove(os.path.join(run_dir, f))
-    os.makedirs(run_dir, exist_ok=True)
+    return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 
 def save_model(path, ens, args):
@@ -820,196 +800,279 @@ def save_model(path, ens, args):
     os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
 
 
-def speed_note(seconds_per_step, steps_left, device, quick_run):
-    """What the rest of the run costs at the rate measured after its first updates. Paper scale on a CPU
-    takes weeks (benchmarks/throughput.py times Table 4's gradient step), so there it says what to do."""
-    seconds = seconds_per_step * steps_left
-    days = int(seconds // 86400)
-    eta = (f"{days} days {seconds % 86400 / 3600:.0f} h" if days else f"{seconds / 3600:.1f} h" if seconds >= 3600
-           else f"{seconds / 60:.0f} min")
-    note = (f"{1 / seconds_per_step:.1f} env steps/s after the first updates: the remaining {steps_left} steps "
-            f"take about {eta} on the {device.type.upper()}")
-    if device.type == "cpu" and days:
-        note += f"; paper scale needs a GPU (--cuda), or a quick CPU run: {quick_run}"
-    return note
+# ----------------------------------------------------------------------------- the same in every script
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def reset_due(ens, optimizers, num_resets, global_step, grad_step, replay_ratio, reset_interval, log, write):
-    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step
-    `global_step`, each written to resets.csv and printed. Returns the number of resets done."""
-    while num_resets < num_resets_due(global_step, reset_interval, ens.num_members, replay_ratio):
-        member = oldest_member(num_resets, ens.num_members)  # theta_k: the member reset longest ago
-        reset_member(ens, optimizers, member)
-        num_resets += 1
-        log.write({"global_step": global_step, "grad_step": grad_step, "member": member})
-        write(f"step {global_step}: reset member {member}")
-    return num_resets
+def usage_error(message):
+    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+    Parser(prog=os.path.basename(__file__)).error(message)
 
 
-QUICK_RUN = "--total-timesteps 200000 --reset-interval 40000"  # what a CPU does in hours
-STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # rows of wcsac_update's result
+def integer(text):
+    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
+    if not value.is_integer():
+        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
+    return int(value)
 
 
-def main(argv=None):
-    args = parse_args(argv)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+def ratio(text):
+    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
+    try:
+        return float(Fraction(text))
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+
+
+def method_name(base, num_members, reset_interval):
+    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
+    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
+def did_you_mean(name, candidates):
+    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
+def resumed(p, args, script):
+    """--resume: the run's own config.json; flags added since the run was started take their defaults, and only
+    --cuda and --progress-bar come from the command line."""
+    try:
+        with open(os.path.join(args.resume, "config.json")) as f:
+            config = json.load(f)
+    except (OSError, ValueError) as e:
+        p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
+    if not isinstance(config, dict) or config.get("script") != script:
+        p.error(f"--resume {args.resume}: not a run of {script}.py")
+    defaults = vars(p.parse_args([]))
+    for key in ["env", "seed", "total_timesteps", "num_members", "replay_ratio", "reset_interval"]:  # every run's
+        if key not in config:
+            p.error(f"--resume {args.resume}: its config.json lacks '{key}'; a default would change the run")
+    for action in p._actions:  # every value as its flag would take it
+        value, fits = config.get(action.dest), True
+        if value is None or action.dest == "help":
+            continue
+        if isinstance(action.default, bool) or action.type is None:
+            fits = isinstance(value, bool if isinstance(action.default, bool) else str)
+        else:
+            try:
+                fits = not isinstance(value, bool) and action.type(str(value)) == value
+            except (argparse.ArgumentTypeError, ValueError):
+                fits = False
+        if not fits or (action.choices and value not in action.choices):
+            p.error(f"--resume {args.resume}: its config.json gives {action.dest} as {value!r}, which "
+                    f"{action.option_strings[0]} does not take")
+    values = {**defaults, **config}
+    values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
+    values.pop("device", None)
+    return argparse.Namespace(**values)
+
+
+RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
+
+
+def claim_run_dir(args, device):
+    """The run folder, locked for this process (a lock the system drops when the process ends, however it ends).
+    A new run never takes a folder holding another run's logs (one line) unless --overwrite, which removes them;
+    then config.json is written. Returns the folder and its lock."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        lock = os.open(run_dir, os.O_RDONLY)  # the folder itself, so that the lock writes nothing into it
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        usage_error(f"{run_dir} is in use by another run that is still going")
+    except OSError as e:
+        usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
     if not args.resume:
-        claim_run_dir(run_dir, args.overwrite)
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
-
-    env, eval_env = make_env(args.env_id), make_env(args.env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    # T of the budget conversion: the time limit (1000 in Safety Gym and the MuJoCo tasks).
-    args.episode_length = (env.spec.max_episode_steps if env.spec else None) or 1000
-    args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
-    args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
-    N, rr = args.num_members, exact_ratio(args.replay_ratio)
-    ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init, args.lambda_init, args.risk_level).to(device)
-    optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    loop = {"global_step": 0, "grad_step": 0, "num_resets": 0, "episode": 0, "stats_sum": torch.zeros(len(STATS), N),
-            "stats_count": 0, "chosen_counts": torch.zeros(N, dtype=torch.long), "checkpointed_at": 0, "rows": {},
-            "cumulative_cost": 0.0}
-    if args.resume:
-        loop = load_checkpoint(checkpoint_path, ens, optimizers, rb, args.checkpoint_interval)  # before any log
-    else:
+        found = sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events.out.tfevents."))
+        if found and not args.overwrite:
+            usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
+                        f"--resume {run_dir} to continue that run, or --overwrite to replace it")
+        for f in found:
+            os.remove(os.path.join(run_dir, f))
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
-    rows = loop["rows"]
-    progress = CSVLog(os.path.join(run_dir, "progress.csv"),
-                      ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
-                       "episodic_length", "SPS", *STATS, "oldest", *[f"alpha_{k}" for k in range(N)],
-                       *[f"lambda_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]], rows.get("progress"))
-    evals = CSVLog(os.path.join(run_dir, "evals.csv"),
-                   ["global_step", "return_mean", "return_std", "cost_mean", "cost_std"], rows.get("evals"))
-    resets = CSVLog(os.path.join(run_dir, "resets.csv"), ["global_step", "grad_step", "member"], rows.get("resets"))
-    writer = None
-    if args.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(run_dir, purge_step=loop["global_step"] + 1 if args.resume else None)
-    print(f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
-          f"budget d={args.cost_budget:.4f}/step, device={device}; "
-          f"{'resuming at step %d in' % loop['global_step'] if args.resume else 'logging to'} {run_dir}",
-          file=sys.stderr, flush=True)  # on its own line, before the bar
-    from tqdm import tqdm
-    bar = tqdm(total=args.total_timesteps, initial=loop["global_step"], disable=not args.progress_bar, unit="step",
-               mininterval=1.0)
+    return run_dir, lock
 
-    grad_step, num_resets, episode = loop["grad_step"], loop["num_resets"], loop["episode"]
-    stats_sum, stats_count = loop["stats_sum"].to(device), loop["stats_count"]
-    chosen_counts, checkpointed_at = loop["chosen_counts"], loop["checkpointed_at"]
-    cumulative_cost = loop["cumulative_cost"]
-    # A checkpoint holds the agent before the resets of its step (they come after its evaluation): do them now.
-    num_resets = reset_due(ens, optimizers, num_resets, loop["global_step"], grad_step, rr, args.reset_interval,
-                           resets, bar.write)
-    obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
-    ep_return, ep_cost, ep_length = 0.0, 0.0, 0
-    last_row_time, last_row_step, eval_time, eval_seconds = time.time(), loop["global_step"], 0.0, 0.0
-    first_update = None  # (time, env step, eval seconds) at this process's first update, for speed_note
+
+def read_checkpoint(path, script, num_members, checkpoint_interval):
+    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
     try:
-        for global_step in range(loop["global_step"] + 1, args.total_timesteps + 1):
-            # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_safe (Sec. 5).
-            if global_step <= args.learning_starts:
-                action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
-            else:
-                action_t, chosen = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device),
-                                                    args.beta, args.kappa, num_resets)
-                action = torch.cat([action_t, chosen.to(action_t.dtype)]).cpu().numpy()  # the step's one host sync
-                action, chosen = action[:-1], int(action[-1])
-                chosen_counts[chosen] += 1
-            # Alg. 1: execute a_t, store the transition (with its cost) in D.
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            cost = float(info.get("cost", 0.0))
-            rb.add(obs, action, reward, cost, next_obs, terminated)
-            obs, ep_return, ep_length = next_obs, ep_return + float(reward), ep_length + 1
-            ep_cost, cumulative_cost = ep_cost + cost, cumulative_cost + cost
-            # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
-            while grad_step < num_updates_due(global_step, args.learning_starts, rr):
-                stats_sum += wcsac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
-                                          args.target_entropy, args.cost_budget)
-                stats_count, grad_step = stats_count + 1, grad_step + 1
-            if first_update is None and stats_count:
-                first_update = (time.time(), global_step, eval_seconds)
-            elif first_update and global_step == first_update[1] + 100:
-                seconds = time.time() - first_update[0] - (eval_seconds - first_update[2])
-                bar.write(speed_note(seconds / 100, args.total_timesteps - global_step, device, QUICK_RUN))
-            episode_ended = terminated or truncated
-            if episode_ended:
-                now = time.time()
-                sps = (global_step - last_row_step) / max(now - last_row_time - eval_time, 1e-9)
-                alpha, lam = ens.log_alpha.detach().exp().cpu(), ens.lagrange.detach().cpu()
-                taken = chosen_counts / max(int(chosen_counts.sum()), 1)
-                row = {"global_step": global_step, "grad_step": grad_step, "episodic_return": ep_return,
-                       "episodic_cost": ep_cost, "cumulative_cost": cumulative_cost, "episodic_length": ep_length,
-                       "SPS": round(sps, 1), "oldest": oldest_member(num_resets, N),
-                       **{f"alpha_{k}": float(alpha[k]) for k in range(N)},
-                       **{f"lambda_{k}": float(lam[k]) for k in range(N)},
-                       **{f"p_select_{k}": float(taken[k]) if chosen_counts.sum() else "" for k in range(N)}}
-                if stats_count:
-                    row.update(zip(STATS, (stats_sum / stats_count).mean(dim=1).tolist()))
-                progress.write(row)
-                if writer:  # CleanRL's names: charts/episodic_return, losses/qf_loss, ...
-                    for name in ["episodic_return", "episodic_cost", "cumulative_cost", "episodic_length", "SPS"]:
-                        writer.add_scalar(f"charts/{name}", row[name], global_step)
-                    for name in STATS:
-                        if name in row:
-                            writer.add_scalar(f"losses/{name}", row[name], global_step)
-                    writer.add_scalar("losses/alpha", float(alpha.mean()), global_step)
-                    writer.add_scalar("losses/lambda", float(lam.mean()), global_step)
-                bar.set_postfix(ret=f"{ep_return:.1f}", cost=ep_cost, resets=num_resets, refresh=False)  # live rate
-                stats_sum.zero_()
-                stats_count, eval_time, last_row_time, last_row_step = 0, 0.0, now, global_step
-                chosen_counts.zero_()
-                episode += 1
-                obs, _ = env.reset(seed=episode_seed(args.seed, 0, episode))
-                ep_return, ep_cost, ep_length = 0.0, 0.0, 0
-            # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
-            # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
-            if global_step % args.eval_interval == 0 or global_step == args.total_timesteps:
-                start = time.time()
-                mean, std, cost_mean, cost_std = evaluate(ens, eval_env, args.eval_episodes, args.beta, args.kappa,
-                                                          num_resets, device, args.seed, global_step)
-                evals.write({"global_step": global_step, "return_mean": mean, "return_std": std,
-                             "cost_mean": cost_mean, "cost_std": cost_std})
-                if writer:
-                    writer.add_scalar("eval/episodic_return", mean, global_step)
-                    writer.add_scalar("eval/episodic_cost", cost_mean, global_step)
-                bar.write(f"step {global_step}: eval return {mean:.2f} +- {std:.2f}, cost {cost_mean:.1f}")
-                eval_time += time.time() - start
-                eval_seconds += time.time() - start
-            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
-            if (episode_ended and args.checkpoint_interval
-                    and global_step // args.checkpoint_interval > checkpointed_at // args.checkpoint_interval):
-                checkpointed_at = global_step
-                save_checkpoint(checkpoint_path, ens, optimizers, rb, {
-                    "global_step": global_step, "grad_step": grad_step, "num_resets": num_resets, "episode": episode,
-                    "stats_sum": stats_sum.cpu(), "stats_count": stats_count, "chosen_counts": chosen_counts,
-                    "checkpointed_at": checkpointed_at, "cumulative_cost": cumulative_cost,
-                    "rows": {"progress": progress.rows, "evals": evals.rows, "resets": resets.rows}},
-                    args.checkpoint_buffer == "yes")
-            if global_step == args.total_timesteps and args.save_model:
-                save_model(os.path.join(run_dir, "model.pt"), ens, args)
-            # Alg. 1: if t % (T_reset / N) == 0, reset theta_k and k <- (k + 1) % N.
-            num_resets = reset_due(ens, optimizers, num_resets, global_step, grad_step, rr, args.reset_interval,
-                                   resets, bar.write)
-            bar.update(1)
-    except KeyboardInterrupt:
-        print(f"\ninterrupted; logs so far are in {run_dir}", file=sys.stderr)
-        sys.exit(130)
-    finally:
-        bar.close()
-        if writer:
-            writer.close()
-    env.close()
-    eval_env.close()
-    return run_dir
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
+    except FileNotFoundError:
+        run_dir = os.path.dirname(path)
+        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
+                    if checkpoint_interval == 0 else
+                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
+                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
+    except Exception as e:
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    if not isinstance(state, dict) or state.get("script") != script:
+        usage_error(f"{path} was not written by {script}.py")
+    if state["num_members"] != num_members:
+        usage_error(f"{path} holds {state['num_members']} members, the run's config {num_members}")
+    return state
+
+
+class RunLog:
+    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, every row
+    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines printed above it. On
+    --resume each CSV is cut, atomically, to the rows the checkpoint counts (loop.rows, kept here)."""
+
+    def __init__(self, args, device, loop, fields, stats, title, quick_run):
+        self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
+        self.run_dir, self.lock = claim_run_dir(args, device)
+        paths, kept = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}, {}
+        for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
+            try:
+                with open(path, newline="") as f:
+                    kept[name] = f.readlines()[:loop.rows[name] + 1]
+            except OSError as e:
+                usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
+            if len(kept[name]) < loop.rows[name] + 1 or not kept[name][-1].endswith("\n"):
+                usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was cut or "
+                            f"replaced; start the run again in another folder")
+        for name, columns in fields.items():
+            path = paths[name]
+            if args.resume:
+                with open(path + ".tmp", "w", newline="") as f:
+                    f.writelines(kept[name])
+                os.replace(path + ".tmp", path)  # atomic: the whole log or the cut one, never half of it
+            self.files[name] = open(path, "a" if args.resume else "w", newline="")
+            self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
+            if not args.resume:
+                self.writers[name].writeheader()
+                self.files[name].flush()
+        if args.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+        print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
+              file=sys.stderr, flush=True)  # on its own line, before the bar
+        from tqdm import tqdm
+        self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
+                        unit="step", mininterval=1.0)
+        self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
+        self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
+        self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
+
+    def write(self, loop, name, row):
+        self.writers[name].writerow(row)
+        self.files[name].flush()
+        loop.rows[name] += 1
+        for key, value in row.items() if self.tb and name != "resets" else []:
+            if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
+                group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
+                self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
+
+    def rate(self, since, step):
+        """Env steps per second since `since` (time, env step, eval seconds), evaluation time left out."""
+        return (step - since[1]) / max(time.time() - since[0] - (self.eval_seconds - since[2]), 1e-9)
+
+    def episode(self, loop, extra):
+        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen;
+        then the sums start again for the next one."""
+        counts, step = loop.chosen_counts.tolist(), loop.global_step
+        row = {"global_step": step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
+               "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
+               "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
+               **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
+        means = (loop.stats_sum / loop.stats_count).tolist() if loop.stats_count else []  # [stats, N]
+        for name, values in zip(self.stats, means):
+            for k, value in enumerate(values):  # read for this row anyway: checked here, no sync of its own
+                if not math.isfinite(value):
+                    self.stop(loop, f"member {k}'s {name} ({value})")
+            row[name] = sum(values) / len(values)
+        self.write(loop, "progress", row)
+        self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
+        self.last_row = (time.time(), step, self.eval_seconds)
+        self.threads.fit()
+        loop.stats_sum.zero_()
+        loop.chosen_counts.zero_()
+        loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
+
+    def stop(self, loop, what):
+        """A value that is not finite ends the run: one line, exit status 1; its logs and last checkpoint stay."""
+        self.bar.close()
+        sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
+                 f"and its last checkpoint are kept in {self.run_dir}")
+
+    def evaluation(self, loop, row, seconds):
+        self.write(loop, "evals", {"global_step": loop.global_step, **row})
+        self.eval_seconds += seconds
+        self.bar.write(f"step {loop.global_step}: eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
+
+    def reset(self, loop, member):
+        self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
+        self.bar.write(f"step {loop.global_step}: reset member {member}")
+
+    def step(self, loop):
+        """The bar moves on; 100 env steps after this process's first update, what the rest of the run costs (paper
+        scale on a CPU takes weeks, benchmarks/throughput.py times Table 4's step: then it says what to do)."""
+        self.bar.update(1)
+        if self.first_update is None and loop.grad_step:
+            self.first_update = (time.time(), loop.global_step, self.eval_seconds)
+        elif self.first_update and loop.global_step == self.first_update[1] + 100:
+            rate, left = self.rate(self.first_update, loop.global_step), self.total - loop.global_step
+            hint = f"; paper scale needs a GPU (--cuda), or a quick CPU run: {self.quick_run}"
+            self.bar.write(f"{rate:.1f} env steps/s after the first updates: the remaining {left} steps take about "
+                           f"{left / rate / 3600:.1f} h" + (hint if left / rate > 86400 and self.cpu else ""))
+
+    def close(self):
+        os.close(self.lock)
+        self.bar.close()
+        for f in self.files.values():
+            f.close()
+        if self.tb:
+            self.tb.close()
+
+
+class Threads:
+    """torch's intra-op threads on a CPU, fitted to the cores that other processes leave free (from /proc/stat,
+    less this process's own CPU time). One thread per core, torch's default, spins waiting for a core that another
+    busy process holds: with one busy process on 2 cores a run was 11x slower (docs/speed.md). A count of threads
+    does not change a run's numbers (checked: same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it."""
+
+    def __init__(self, threads):
+        env = os.environ.get("OMP_NUM_THREADS", "")
+        self.fixed = threads or (int(env) if env.isdigit() else 0)
+        self.cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        if self.fixed:
+            torch.set_num_threads(self.fixed)
+        elif os.path.exists("/proc/stat"):
+            self.last = self.read()
+            time.sleep(0.2)
+            self.fit()
+
+    @staticmethod
+    def read():
+        with open("/proc/stat") as f:
+            ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+        own = os.times()
+        return sum(ticks), ticks[3] + ticks[4], own.user + own.system
+
+    def fit(self):
+        if self.fixed or not hasattr(self, "last"):
+            return
+        now, (total, idle, own) = self.read(), self.last
+        self.last, hz, cpus = now, os.sysconf("SC_CLK_TCK"), os.cpu_count() or 1
+        wall = (now[0] - total) / hz / cpus  # seconds since the last reading
+        if wall > 0:
+            others = ((now[0] - total) - (now[1] - idle)) / hz / wall - (now[2] - own) / wall  # cores kept busy
+            threads = max(1, min(self.cores, round(self.cores - others)))
+            if threads != torch.get_num_threads():
+                torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

@@ -596,20 +596,30 @@ def test_tensorboard_gets_the_costs_and_a_resume_purges_its_later_events(tmp_run
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=SummaryWriter))
     R.main(TINY + ["--learning-starts", "100", "--total-timesteps", "600", "--eval-interval", "600",
                    "--reset-interval", "600", "--tensorboard", "--checkpoint-interval", "350", "--log-dir", tmp_run])
-    tags = {tag for tag, _, _ in scalars}
-    assert {"charts/episodic_cost", "charts/cumulative_cost", "losses/qc_loss", "losses/cvar", "losses/lambda",
-            "eval/episodic_cost", "eval/episodic_return"} <= tags
+    def logged(tag):
+        return [(v, step) for t, v, step in scalars if t == tag]
+    assert {"charts/episodic_cost", "charts/cumulative_cost", "losses/qc_loss", "losses/cvar", "charts/lambda_0",
+            "charts/lambda_1", "eval/cost_mean", "eval/return_mean"} <= {tag for tag, _, _ in scalars}
     progress = read_csv(os.path.join(tmp_run, "progress.csv"))
     assert [int(r["global_step"]) for r in progress] == [200, 400, 600]
     costs = [float(r["episodic_cost"]) for r in progress]
     assert float(progress[-1]["cumulative_cost"]) == sum(costs)
-    tb_costs = [(v, step) for tag, v, step in scalars if tag == "charts/episodic_cost"]
-    assert tb_costs == list(zip(costs, [200, 400, 600]))
+    assert logged("charts/episodic_cost") == list(zip(costs, [200, 400, 600]))
+    assert logged("charts/cumulative_cost") == list(zip(np.cumsum(costs).tolist(), [200, 400, 600]))
+    for column, tag in [("lambda_0", "charts/lambda_0"), ("lambda_1", "charts/lambda_1"), ("qc_loss", "losses/qc_loss"),
+                        ("cvar", "losses/cvar")]:  # the rows' values (the CSV's text is what float() gave back)
+        assert logged(tag) == [(float(r[column]), int(r["global_step"])) for r in progress], tag
+    (evaluation,) = read_csv(os.path.join(tmp_run, "evals.csv"))
+    assert logged("eval/cost_mean") == [(float(evaluation["cost_mean"]), 600)]
+    assert logged("eval/return_mean") == [(float(evaluation["return_mean"]), 600)]
     # a resume from the checkpoint at step 400 drops TensorBoard's later events and writes them again
+    before = list(scalars)
     scalars.clear()
     R.main(["--resume", tmp_run, "--no-progress-bar"])
     assert purge_steps == [None, 401] and min(step for _, _, step in scalars) == 600
     assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "progress.csv"))] == [200, 400, 600]
+    again = [(tag, v, step) for tag, v, step in before if step > 400 and tag != "charts/SPS"]
+    assert [(tag, v, step) for tag, v, step in scalars if tag != "charts/SPS"] == again  # the same events again
 
 
 def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_episodes(tmp_run, tmp_path,

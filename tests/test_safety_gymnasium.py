@@ -63,8 +63,8 @@ def test_a_safety_gymnasium_id_is_never_taken_by_a_built_in_task():
 
 def test_the_built_in_speed_limit_tasks_run_on_gymnasium_0_28_too(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working folder
-    assert R.speed_limit_task("HopperSpeedLimit") == "Hopper-v4"  # gymnasium 0.28 has no v5
     env = R.make_env(R.resolve_env_id("HopperSpeedLimit", pytest.fail))
+    assert env.spec.id == "Hopper-v4"  # gymnasium 0.28 has no v5
     env.reset(seed=0)
     assert env.step(np.zeros(env.action_space.shape))[4]["cost"] in (0.0, 1.0)
     env.close()
