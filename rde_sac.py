@@ -657,8 +657,8 @@ def resumed(p, args, script):
         value, fits = config.get(action.dest), True
         if value is None or action.dest == "help":
             continue
-        if isinstance(action.default, bool) or action.type is None:
-            fits = isinstance(value, bool if isinstance(action.default, bool) else str)
+        if isinstance(action.default, bool) or action.type is None:  # an untyped flag may be resolved to a number
+            fits = isinstance(value, bool) if isinstance(action.default, bool) else type(value) in (str, int, float)
         else:
             try:
                 fits = not isinstance(value, bool) and action.type(str(value)) == value
@@ -834,18 +834,16 @@ class RunLog:
 
 
 class Threads:
-    """torch's intra-op threads on a CPU, fitted to the cores that other processes leave free (from /proc/stat,
-    less this process's own CPU time). One thread per core, torch's default, spins waiting for a core that another
-    busy process holds: with one busy process on 2 cores a run was 11x slower (docs/speed.md). A count of threads
-    does not change a run's numbers (checked: same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it."""
+    """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the last
+    look, less this process's own CPU time (at most torch's default). One thread per core, torch's way, spins waiting
+    for a core another busy process holds: 11x slower beside one on 2 cores (docs/speed.md). The count does not
+    change a run's numbers (the same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it instead."""
 
     def __init__(self, threads):
         env = os.environ.get("OMP_NUM_THREADS", "")
-        self.fixed = threads or (int(env) if env.isdigit() else 0)
-        self.cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        if self.fixed:
-            torch.set_num_threads(self.fixed)
-        elif os.path.exists("/proc/stat"):
+        self.fixed, self.cores, self.last = threads or (int(env) if env.isdigit() else 0), torch.get_num_threads(), None
+        torch.set_num_threads(self.fixed or self.cores)
+        if not self.fixed and os.path.exists("/proc/stat"):
             self.last = self.read()
             time.sleep(0.2)
             self.fit()
@@ -854,21 +852,18 @@ class Threads:
     def read():
         with open("/proc/stat") as f:
             ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
-        own = os.times()
-        return sum(ticks), ticks[3] + ticks[4], own.user + own.system
+        return sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])  # ticks, idle ticks, own CPU seconds
 
     def fit(self):
-        if self.fixed or not hasattr(self, "last"):
+        if self.last is None:
             return
-        now, (total, idle, own) = self.read(), self.last
-        self.last, hz, cpus = now, os.sysconf("SC_CLK_TCK"), os.cpu_count() or 1
-        wall = (now[0] - total) / hz / cpus  # seconds since the last reading
-        if wall > 0:
-            others = ((now[0] - total) - (now[1] - idle)) / hz / wall - (now[2] - own) / wall  # cores kept busy
-            threads = max(1, min(self.cores, round(self.cores - others)))
-            if threads != torch.get_num_threads():
-                torch.set_num_threads(threads)
-
+        now = self.read()
+        total, idle, own = (a - b for a, b in zip(now, self.last))
+        self.last = now
+        seconds = total / os.sysconf("SC_CLK_TCK") / (os.cpu_count() or 1)  # wall time since the last look
+        if seconds > 0:
+            others = (total - idle) / os.sysconf("SC_CLK_TCK") / seconds - own / seconds  # cores others keep busy
+            torch.set_num_threads(max(1, min(self.cores, round(self.cores - others))))
 
 if __name__ == "__main__":
     main()

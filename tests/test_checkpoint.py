@@ -259,7 +259,7 @@ def test_resume_refuses_a_config_json_of_wrong_values_or_missing_a_runs_key_in_o
     config = json.load(open(path))
     for damaged, message in [({**config, "seed": "one"}, "gives seed as 'one', which --seed does not take"),
                              ({**config, "batch_size": [32]}, "gives batch_size as [32], which --batch-size does"),
-                             ({**config, "env": 3}, "gives env as 3, which --env does not take"),
+                             ({**config, "env": ["Pendulum-v1"]}, "gives env as ['Pendulum-v1'], which --env"),
                              ({**config, "tensorboard": "no"}, "gives tensorboard as 'no', which --tensorboard"),
                              ({k: v for k, v in config.items() if k != "seed"}, "lacks 'seed'"),
                              ([config], "not a run of")]:

@@ -217,10 +217,12 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
     others are idle, 3 beside one busy process, 1 (never 0) when all are taken; a fixed count is left alone."""
     import os
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(R.torch, "get_num_threads", lambda: 4)  # torch's default here: the cap
     monkeypatch.setattr(os, "sysconf", lambda name: 100)
     monkeypatch.setattr(R.time, "sleep", lambda s: None)
+    set_to = []
+    monkeypatch.setattr(R.torch, "set_num_threads", set_to.append)
     before = torch.get_num_threads()
     try:
         for others, own, expected in [(0.0, 1.0, 4), (1.0, 1.0, 3), (2.2, 0.5, 2), (4.0, 0.0, 1)]:
@@ -228,10 +230,10 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
             readings = iter([(0, 0, 0.0), (400, 400 - round((others + own) * 100), own)])
             monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
             R.Threads(0)
-            assert torch.get_num_threads() == expected, (others, own)
+            assert set_to[-1] == expected, (others, own)
         R.Threads(2)
-        assert torch.get_num_threads() == 2
+        assert set_to[-1] == 2
         monkeypatch.setenv("OMP_NUM_THREADS", "1")
-        assert R.Threads(0).fixed == 1 and torch.get_num_threads() == 1
+        assert R.Threads(0).fixed == 1 and set_to[-1] == 1
     finally:
         torch.set_num_threads(before)
