@@ -275,12 +275,14 @@ class EnsembleAdam(torch.optim.Optimizer):
 # Replay buffer: single frames stored once, on the training device. Slot i holds the newest frame of s_t with a_t,
 # the clipped reward and the learning terminal; s_{t+1} is slot i + 1. An episode's last observation takes a slot
 # of its own, which starts no transition. Stacks are rebuilt at sampling time, repeating an episode's first frame
-# before its start (FrameStackObservation's padding).
+# before its start (FrameStackObservation's padding). Vectors (stack 1), small beside a frame, keep s_{t+1} in
+# slot i too (next_frames): every slot is then a transition, and a minibatch is a plain uniform draw.
 class ReplayBuffer:
-    TENSORS = ["frames", "action", "reward", "terminal", "first", "valid"]  # what a checkpoint keeps
+    TENSORS = ["frames", "next_frames", "action", "reward", "terminal", "first", "valid"]  # what a checkpoint keeps
 
     def __init__(self, capacity, frame_shape, dtype, stack, device):
         self.frames = torch.zeros(capacity, *frame_shape, dtype=dtype, device=device)
+        self.next_frames = torch.zeros(capacity if stack == 1 else 0, *frame_shape, dtype=dtype, device=device)
         self.action = torch.zeros(capacity, dtype=torch.long, device=device)
         self.reward = torch.zeros(capacity, device=device)
         self.terminal = torch.zeros(capacity, device=device)
@@ -298,6 +300,11 @@ class ReplayBuffer:
         self.pos, self.size = (j + 1) % self.capacity, min(self.size + 1, self.capacity)
 
     def add(self, obs, action, reward, terminal, next_obs, episode_end):
+        if self.stack == 1:
+            i, self.pos, self.size = self.pos, (self.pos + 1) % self.capacity, min(self.size + 1, self.capacity)
+            self.frames[i], self.next_frames[i] = torch.as_tensor(obs), torch.as_tensor(next_obs)
+            self.action[i], self.reward[i], self.terminal[i] = int(action), float(reward), float(terminal)
+            return
         if self.new_episode:
             self._write_frame(obs, first=True)
         i = (self.pos - 1) % self.capacity  # the slot of obs
@@ -306,9 +313,7 @@ class ReplayBuffer:
         self.valid[i], self.newest, self.new_episode = True, i, episode_end
 
     def _stack(self, idx):
-        """Frame indices [B, stack] (oldest first) of the observations at slots idx; [B] for vectors (stack 1)."""
-        if self.stack == 1:
-            return idx
+        """Frame indices [B, stack] (oldest first) of the observations at slots idx."""
         cols, same_episode = [idx], torch.ones_like(idx, dtype=torch.bool)
         for d in range(1, self.stack):
             same_episode = same_episode & ~self.first[(idx - d + 1) % self.capacity]
@@ -316,6 +321,9 @@ class ReplayBuffer:
         return torch.stack(cols[::-1], dim=1)
 
     def sample(self, batch_size, tries=16):
+        if self.stack == 1:
+            idx = torch.randint(0, self.size, (batch_size,), device=self.frames.device)
+            return self.frames[idx], self.action[idx], self.reward[idx], self.next_frames[idx], self.terminal[idx]
         # Uniform over valid slots without a host sync: the first valid one of `tries` uniform draws. Few slots are
         # invalid (one per episode, and `stack` at the write position), so all `tries` miss with probability
         # (invalid fraction)^16; those fall back to the newest transition.
@@ -388,6 +396,8 @@ def composite_action(ens, obs, beta, num_resets, generator=None):
     and the chosen member [1], both on the device."""
     q = ens.q(obs).squeeze(1)  # [N, A]: one batched forward gives every member's Q
     proposals = q.argmax(dim=-1)  # [N]
+    if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
+        return proposals, torch.zeros(1, dtype=torch.long, device=q.device)
     if num_resets == 0:
         p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=q.device)
     else:
@@ -522,10 +532,11 @@ def main(argv=None):
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
     optimizer = make_optimizer(ens, args.optimizer, args.lr)
-    # A run shorter than --buffer-size keeps every transition: a slot each, and one per episode for its last
-    # observation (at most one per step), so 2 * total + 1 slots suffice.
-    rb = ReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 1), obs_shape[1:] if atari else obs_shape,
-                      torch.uint8 if atari else torch.float32, obs_shape[0] if atari else 1, device)
+    # A run shorter than --buffer-size keeps every transition: a slot each, and on Atari one per episode for its
+    # last observation (at most one per step), so 2 * total + 1 slots suffice there.
+    rb = ReplayBuffer(min(args.buffer_size, (2 if atari else 1) * args.total_timesteps + 1),
+                      obs_shape[1:] if atari else obs_shape, torch.uint8 if atari else torch.float32,
+                      obs_shape[0] if atari else 1, device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
     loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
                            stats_sum=torch.zeros(len(STATS), N, device=device), stats_count=0,

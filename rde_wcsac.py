@@ -372,6 +372,8 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, gen
     first reset. Returns the action [A] and the chosen member [1], both on the device."""
     sampled, _, mean = ens.act(obs.unsqueeze(0), generator)
     proposals = (mean if deterministic else sampled).squeeze(1)  # [N, A]
+    if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
+        return proposals[0], torch.zeros(1, dtype=torch.long, device=obs.device)
     if num_resets == 0:
         p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=obs.device)
     else:

@@ -246,9 +246,9 @@ def test_members_learn_independently_from_the_same_minibatch(cnn):
 
 @pytest.mark.parametrize("cnn", [False, True])
 def test_ensemble_ops_do_not_grow_with_the_number_of_members(cnn):
-    """Batched, not a Python loop: one update and one action issue the same torch calls for N = 1 and N = 4."""
+    """Batched, not a Python loop: one update and one action issue the same torch calls for N = 2 and N = 4."""
     counts = []
-    for N in (1, 4):
+    for N in (2, 4):  # (N = 1 acts without a draw: composite_action skips p_select)
         ens = tiny(N, cnn)
         opt = R.make_optimizer(ens, "adam", 1e-3)
         R.dqn_update(ens, opt, batch(cnn, B=4), 0.99, 10.0)
@@ -334,25 +334,26 @@ def test_epsilon_schedule_is_linear_then_constant():
 
 
 # ----------------------------------------------------------------------------- replay buffer
-def test_vector_buffer_stores_each_observation_once_and_bootstraps_through_truncation():
+def test_vector_buffer_keeps_whole_transitions_and_bootstraps_through_truncation():
+    """Vectors: a slot per transition (s_t, a_t, r_t, terminal, s_{t+1}); the ring of 10 keeps the last 10 of 11."""
     rb = R.ReplayBuffer(10, (2,), torch.float32, 1, "cpu")
-    assert rb.frames.shape == (10, 2)
-    transitions, t = {}, 0
+    assert rb.frames.shape == rb.next_frames.shape == (10, 2)
+    transitions, order, t = {}, [], 0
     for episode, length, end in [(0, 3, "truncated"), (1, 2, "terminated"), (2, 6, "truncated")]:
         obs = np.array([episode, 0], np.float32)
         for i in range(length):
             nxt = np.array([episode, i + 1], np.float32)
             rb.add(obs, t % ACT, float(t), end == "terminated" and i == length - 1, nxt, i == length - 1)
             transitions[(episode, i)] = (t % ACT, float(t), float(end == "terminated" and i == length - 1), i + 1)
+            order.append((episode, i))
             obs, t = nxt, t + 1
-    # 11 transitions and 3 final observations take 14 slots: the ring of 10 lost episode 0's 4
     obs, action, reward, next_obs, terminal = rb.sample(2000)
     seen = set()
     for o, a, r, n, d in zip(obs.tolist(), action.tolist(), reward.tolist(), next_obs.tolist(), terminal.tolist()):
         key = (int(o[0]), int(o[1]))
         assert transitions[key] == (a, r, d, int(n[1])) and n[0] == o[0], key  # a stored transition, whole
         seen.add(key)
-    assert seen == {(1, 0), (1, 1), *[(2, i) for i in range(6)]}  # every stored one is drawn, nothing else
+    assert seen == set(order[-10:])  # every stored one is drawn, nothing else: the first was overwritten
 
 
 def test_atari_wrapper_chain_and_frame_buffer_on_a_real_rom():

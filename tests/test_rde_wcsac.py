@@ -319,9 +319,9 @@ def test_actor_pays_for_cvar_and_members_learn_independently():
 
 
 def test_ensemble_ops_do_not_grow_with_the_number_of_members():
-    """Batched, not a Python loop: one update and one act issue the same torch calls for N = 1 and N = 5."""
+    """Batched, not a Python loop: one update and one act issue the same torch calls for N = 2 and N = 5."""
     counts = []
-    for N in (1, 5):
+    for N in (2, 5):  # (N = 1 acts without a draw: composite_action skips p_select)
         ens = tiny(N)
         opt = R.make_optimizers(ens, 1e-3, 1e-3)
         R.wcsac_update(ens, opt, batch(), 0.99, 0.005, -2.0, 0.5)

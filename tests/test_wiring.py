@@ -78,9 +78,8 @@ def stored_terminals(script, run_dir):
     """The terminal flag and the next observation's step count of every transition in the final checkpoint's
     replay buffer."""
     buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
-    if script == "rde_dqn":  # slot i: obs, action, terminal; slot i + 1: next obs; valid: slot starts a transition
-        valid = buffer["valid"].nonzero().squeeze(1)
-        return buffer["terminal"][valid], buffer["frames"][valid + 1, 0] * 1000
+    if script == "rde_dqn":  # vectors: slot i holds obs, action, terminal and the next obs
+        return buffer["terminal"], buffer["next_frames"][:, 0] * 1000
     data = buffer["data"]  # rows (obs, action, reward[, cost], next_obs, terminated)
     return data[:, -1], data[:, -3] * 1000
 
