@@ -67,9 +67,13 @@ def arguments():
     g("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
     g("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
     g("--lambda-init", type=float, default=math.log(2),
-      help="initial Lagrange multiplier, >= 0 (WCSAC's code: softplus(0) = ln 2)")
+      help="initial Lagrange multiplier (WCSAC's code: softplus(0) = ln 2); > 0 with --multiplier softplus")
     g("--lambda-lr", type=float, default=None,
-      help="Adam learning rate of the multiplier; None: --lr (Table 9: 'Optimizer (all)')")
+      help="Adam learning rate of the multiplier; None: 50 x --lr (WCSAC's command line: lr * lr_s, lr_s 50)")
+    g("--damping", type=float, default=10.0, help="the actor's penalty is (lambda - damping * mean(d - CVaR)) * "
+      "CVaR (WCSAC's command line: damp_s 10)")
+    g("--multiplier", choices=["softplus", "projected"], default="softplus",
+      help="lambda = softplus(raw), as WCSAC's code trains it, or projected dual ascent on lambda >= 0 (ours)")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
     g("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
     g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
@@ -151,9 +155,10 @@ class Ensemble(nn.Module):
     temperatures and Lagrange multipliers."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
-                 risk_level):
+                 risk_level, softplus=True):
         super().__init__()
-        self.num_members, self.alpha_init, self.lambda_init = num_members, alpha_init, lambda_init
+        self.num_members, self.alpha_init, self.softplus = num_members, alpha_init, softplus
+        self.lambda_init = math.log(math.expm1(lambda_init)) if softplus else lambda_init  # the raw value
         self.cvar_weight = cvar_weight(risk_level)
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
         self.critic = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])  # twins: dim 1
@@ -163,7 +168,7 @@ class Ensemble(nn.Module):
         self.critic_target.requires_grad_(False)
         self.safety_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.empty(num_members))
-        self.lagrange = nn.Parameter(torch.empty(num_members))  # lambda >= 0, kept there by multiplier_step
+        self.lagrange = nn.Parameter(torch.empty(num_members))  # raw: lambda = multiplier() >= 0
         self.register_buffer("action_scale", torch.as_tensor((action_high - action_low) / 2, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((action_high + action_low) / 2, dtype=torch.float32))
         for k in range(num_members):
@@ -178,6 +183,10 @@ class Ensemble(nn.Module):
             target[k] = source[k]
         self.log_alpha[k] = math.log(self.alpha_init)
         self.lagrange[k] = self.lambda_init
+
+    def multiplier(self):
+        """The Lagrange multipliers lambda [N]: softplus(raw) (WCSAC's code) or raw itself (kept >= 0 by projection)."""
+        return F.softplus(self.lagrange) if self.softplus else self.lagrange
 
     def target_pairs(self):
         return zip([*self.critic_target.parameters(), *self.safety_target.parameters()],
@@ -433,8 +442,9 @@ def critic_loss(ens, batch, gamma):
     return (q - target.unsqueeze(1)).pow(2).mean(dim=-1).sum(dim=-1), q.mean(dim=(1, 2)), qc_loss, cvar
 
 
-def actor_alpha_loss(ens, obs, target_entropy):
-    """WCSAC's actor: max Q + entropy - lambda * CVaR(s, pi(s)); SAC's temperature towards the target."""
+def actor_alpha_loss(ens, obs, target_entropy, damp=0.0):
+    """WCSAC's actor: max Q + entropy - (lambda - damp) * CVaR(s, pi(s)), damp [N] the damping term of WCSAC's code
+    (it weakens the penalty while the buffer's CVaR is under budget, strengthens it over); SAC's temperature."""
     action, log_prob, _ = ens.act(obs)
     ens.critic.requires_grad_(False)  # the actor loss trains the actor only
     ens.safety.requires_grad_(False)
@@ -443,7 +453,7 @@ def actor_alpha_loss(ens, obs, target_entropy):
     ens.critic.requires_grad_(True)
     ens.safety.requires_grad_(True)
     alpha = ens.log_alpha.exp().detach().unsqueeze(-1)
-    actor_loss = (alpha * log_prob - q + ens.lagrange.detach().unsqueeze(-1) * cvar).mean(dim=-1)
+    actor_loss = (alpha * log_prob - q + (ens.multiplier().detach() - damp).unsqueeze(-1) * cvar).mean(dim=-1)
     alpha_loss = -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1)
     return actor_loss, alpha_loss
 
@@ -451,26 +461,26 @@ def actor_alpha_loss(ens, obs, target_entropy):
 def lambda_loss(ens, cvar, budget):
     """WCSAC's multiplier loss lambda * (d - CVaR(s, a)) on the buffer's (s, a): descending it raises lambda
     while the CVaR exceeds the per-step budget d and lowers it while under."""
-    return (ens.lagrange.unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
+    return (ens.multiplier().unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
 
 
 def multiplier_step(ens, optimizer, cvar, budget):
-    """One step of the multipliers: Adam on lambda_loss, then projected onto lambda >= 0 (the projected dual
-    ascent of the Lagrangian method, e.g. Stooke et al., ICML 2020). WCSAC's code trains softplus(raw) instead;
-    under budget raw drifts without bound (-24 after 2e5 steps) and lambda then needs ~4e5 steps over budget to
-    come back (benchmarks/multiplier.py). Projected, lambda rests at 0 while the constraint holds and rises as
-    soon as it does not."""
+    """One step of the multipliers: Adam on lambda_loss, through softplus as WCSAC's code does, or (--multiplier
+    projected, ours) on lambda itself, then projected onto lambda >= 0 (projected dual ascent, e.g. Stooke et al.,
+    ICML 2020). Under budget softplus's raw drifts without bound (-24 after 2e5 steps at 1e-3) and lambda then
+    needs ~4e5 steps over budget to come back (benchmarks/multiplier.py); projected, lambda rests at 0."""
     optimizer.zero_grad(set_to_none=True)
     lambda_loss(ens, cvar, budget).sum().backward()
     optimizer.step()
-    with torch.no_grad():
-        ens.lagrange.clamp_(min=0.0)
+    if not ens.softplus:
+        with torch.no_grad():
+            ens.lagrange.clamp_(min=0.0)
 
 
 STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
 
 
-def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
+def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, damping=0.0):
     """One gradient step of every member. Returns detached per-member STATS [6, N] (no host sync)."""
     qf_loss, qf_value, qc_loss, cvar = critic_loss(ens, batch, gamma)
     optimizers["critic"].zero_grad(set_to_none=True)
@@ -478,7 +488,8 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
     (qf_loss.sum() + qc_loss.sum()).backward()
     optimizers["critic"].step()
     optimizers["safety"].step()
-    actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy)
+    damp = damping * (budget - cvar).mean(dim=-1)  # [N]: WCSAC's damp_s * mean(d - CVaR) on the buffer's (s, a)
+    actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy, damp)
     optimizers["actor"].zero_grad(set_to_none=True)
     optimizers["alpha"].zero_grad(set_to_none=True)
     (actor_loss.sum() + alpha_loss.sum()).backward()
@@ -490,24 +501,34 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget):
 
 
 @torch.no_grad()
-def evaluate(ens, env, episodes, beta, kappa, num_resets, device, seed, global_step):
+def evaluate(ens, env, episodes, beta, kappa, gamma, num_resets, device, seed, global_step):
     """The composite agent with mean actions, proposals sampled from p_safe as in training. Its random
     draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
-    evaluates never changes the training run. Returns the evaluation row."""
+    evaluates never changes the training run. Returns the evaluation row, with the safety critics' error
+    where it steers the multiplier: the discounted cost met from each episode's first state and action
+    against the critics' Q_c and CVaR there (means over members and episodes; ours, not the paper's)."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
-    returns, costs = [], []
+    returns, costs, met, critic_qc, critic_cvar = [], [], [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
-        done, ret, cost = False, 0.0, 0.0
+        done, ret, cost, discounted, t = False, 0.0, 0.0, 0.0, 0
         while not done:
-            action, _ = composite_action(ens, torch.as_tensor(obs, dtype=torch.float32, device=device), beta,
-                                         kappa, num_resets, deterministic=True, generator=generator)
+            obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+            action, _ = composite_action(ens, obs_t, beta, kappa, num_resets, deterministic=True, generator=generator)
+            if t == 0:
+                critic_qc.append(ens.qc(obs_t[None], action[None])[0].mean().item())
+                critic_cvar.append(ens.cvar(obs_t[None], action[None]).mean().item())
             obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
-            ret, cost, done = ret + float(reward), cost + float(info.get("cost", 0.0)), terminated or truncated
+            c = float(info.get("cost", 0.0))
+            ret, cost, discounted = ret + float(reward), cost + c, discounted + gamma ** t * c
+            t, done = t + 1, terminated or truncated
         returns.append(ret)
         costs.append(cost)
+        met.append(discounted)
     return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-            "cost_mean": float(np.mean(costs)), "cost_std": float(np.std(costs))}
+            "cost_mean": float(np.mean(costs)), "cost_std": float(np.std(costs)),
+            "discounted_cost": float(np.mean(met)), "critic_qc": float(np.mean(critic_qc)),
+            "critic_cvar": float(np.mean(critic_cvar))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -528,7 +549,7 @@ def main(argv=None):
     args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init, args.lambda_init, args.risk_level).to(device)
+                   args.alpha_init, args.lambda_init, args.risk_level, args.multiplier == "softplus").to(device)
     optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
@@ -543,7 +564,8 @@ def main(argv=None):
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
                      "episodic_length", "SPS", *STATS, "oldest", *[f"alpha_{k}" for k in range(N)],
                      *[f"lambda_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
-        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std"],
+        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std", "discounted_cost",
+                  "critic_qc", "critic_cvar"],
         "resets": ["global_step", "grad_step", "member"]},
         STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
                f"budget d={args.cost_budget:.4f}/step, device={device}",
@@ -574,10 +596,10 @@ def main(argv=None):
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
             while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
                 loop.stats_sum += wcsac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
-                                               args.target_entropy, args.cost_budget)
+                                               args.target_entropy, args.cost_budget, args.damping)
                 loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
             if terminated or truncated:
-                alpha, lam = ens.log_alpha.detach().exp().tolist(), ens.lagrange.detach().tolist()
+                alpha, lam = ens.log_alpha.detach().exp().tolist(), ens.multiplier().detach().tolist()
                 log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost,
                                    **{f"alpha_{k}": a for k, a in enumerate(alpha)},
                                    **{f"lambda_{k}": v for k, v in enumerate(lam)}})
@@ -587,7 +609,7 @@ def main(argv=None):
             # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
             if t % args.eval_interval == 0 or t == args.total_timesteps:
                 start = time.time()
-                log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.beta, args.kappa,
+                log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.beta, args.kappa, args.gamma,
                                               loop.num_resets, device, args.seed, t), time.time() - start)
             # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
             if ((terminated or truncated) and args.checkpoint_interval
@@ -635,13 +657,15 @@ def parse_args(argv=None):
         p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
     if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and 0 < args.alpha_init < math.inf):
         p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
-    args.lambda_lr = args.lr if args.lambda_lr is None else args.lambda_lr
+    args.lambda_lr = 50 * args.lr if args.lambda_lr is None else args.lambda_lr  # WCSAC's command line: lr_s 50
     if not (0 < args.lr < math.inf and 0 < args.lambda_lr < math.inf and math.isfinite(args.beta)):
         p.error(f"--lr and --lambda-lr must be > 0 (finite, as --beta), got {args.lr}, {args.lambda_lr}, {args.beta}")
     if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
         p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
-    if not (args.cost_limit >= 0 and 0 <= args.lambda_init < math.inf):
-        p.error("need --cost-limit >= 0 and --lambda-init >= 0")
+    if not (0 <= args.cost_limit < math.inf and 0 <= args.lambda_init < math.inf and math.isfinite(args.damping)):
+        p.error("need finite --cost-limit >= 0, --lambda-init >= 0 and --damping")
+    if args.multiplier == "softplus" and not args.lambda_init > 0:
+        p.error("--multiplier softplus needs --lambda-init > 0 (softplus never reaches 0)")
     if args.threads < 0:
         p.error(f"--threads must be >= 0, got {args.threads}")
     if not 0 <= args.seed < 2**32:

@@ -1,6 +1,7 @@
 """The Lagrange multiplier after a long stretch under budget: WCSAC's code (lambda = softplus(raw), Adam on
-raw) against rde_wcsac.py's multiplier_step (Adam on lambda, projected onto lambda >= 0), both on WCSAC's loss
-lambda * (d - CVaR) at Table 9's learning rate. The CVaR is held at 0 (under the budget d = 2.5) for
+raw; rde_wcsac.py's default) against rde_wcsac.py's --multiplier projected (Adam on lambda, projected onto
+lambda >= 0), both on WCSAC's loss lambda * (d - CVaR), at --lr (WCSAC's command line runs the multiplier at
+50 x Table 9's 1e-3: --lr 5e-2). The CVaR is held at 0 (under the budget d = 2.5) for
 --under steps, then at d + --excess: the table gives lambda (and raw) at the switch and the number of steps
 over budget until lambda reaches 0.1 and 1.
 
@@ -42,7 +43,7 @@ def softplus_multiplier(under, excess, budget, lr, cap):
 
 def projected_multiplier(under, excess, budget, lr, cap):
     """rde_wcsac.py's multiplier_step on a one-member ensemble, lambda from ln 2."""
-    ens = R.Ensemble(1, 2, 1, 4, np.array([-1.0]), np.array([1.0]), 1.0, math.log(2), 0.5)
+    ens = R.Ensemble(1, 2, 1, 4, np.array([-1.0]), np.array([1.0]), 1.0, math.log(2), 0.5, softplus=False)
     opt = R.make_optimizers(ens, lr, lr)["lambda"]
     for _ in range(under):
         R.multiplier_step(ens, opt, torch.zeros(1, 1), budget)
@@ -62,7 +63,8 @@ def main(argv=None):
     p.add_argument("--under", type=int, default=200_000, help="steps with the CVaR under the budget")
     p.add_argument("--excess", type=float, default=1.0, help="CVaR - d once over budget")
     p.add_argument("--budget", type=float, default=2.5, help="d (Table 9's 25 per 1000-step episode: 2.4999)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Table 9's learning rate")
+    p.add_argument("--lr", type=float, default=1e-3, help="the multiplier's learning rate (Table 9's 1e-3; WCSAC's "
+                   "command line: 5e-2)")
     p.add_argument("--cap", type=int, default=500_000, help="give up after this many steps over budget")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -70,7 +72,7 @@ def main(argv=None):
           f"Adam, lr {args.lr}")
     print(f"{'multiplier':<34} {'lambda at switch':>16} {'raw':>9} {'steps to 0.1':>13} {'steps to 1':>11}")
     for name, run in [("softplus(raw), Adam on raw (WCSAC)", softplus_multiplier),
-                      ("projected, Adam on lambda (ours)", projected_multiplier)]:
+                      ("projected, Adam on lambda (option)", projected_multiplier)]:
         rested, raw, reached = run(args.under, args.excess, args.budget, args.lr, args.cap)
         fmt = lambda level: str(reached[level]) if level in reached else f"> {args.cap}"  # noqa: E731
         print(f"{name:<34} {rested:>16.3g} {'' if raw is None else f'{raw:.1f}':>9} {fmt(0.1):>13} {fmt(1.0):>11}",

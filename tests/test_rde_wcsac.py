@@ -17,10 +17,11 @@ R = load("rde_wcsac")
 OBS, ACT = 3, 2
 
 
-def tiny(N, hidden=8, seed=0, risk_level=0.5):
+def tiny(N, hidden=8, seed=0, risk_level=0.5, softplus=False):
+    """softplus=False: `lagrange` is lambda itself (--multiplier projected), which most tests below read directly."""
     torch.manual_seed(seed)
     return R.Ensemble(N, OBS, ACT, hidden, np.full(ACT, -2.0), np.full(ACT, 2.0), alpha_init=1.0, lambda_init=0.7,
-                      risk_level=risk_level)
+                      risk_level=risk_level, softplus=softplus)
 
 
 def batch(B=16, seed=1):
@@ -54,7 +55,7 @@ def test_reset_leaves_member_k_exactly_as_freshly_built_and_no_other_member_chan
     torch.manual_seed(1234)
     R.reset_member(ens, opt, k)
     torch.manual_seed(1234)
-    fresh = member_tensors(R.Ensemble(1, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5), 0)
+    fresh = member_tensors(R.Ensemble(1, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5, False), 0)
     after = member_tensors(ens, k)
     assert after.keys() == fresh.keys()
     assert {"lagrange", "log_alpha"} <= set(fresh) and any(n.startswith("safety_target.") for n in fresh)
@@ -492,7 +493,9 @@ def test_the_papers_task_is_the_default_and_the_defaults_are_table_9s(without_sa
         R.parse_args([])  # the default task, SafetyPointGoal1-v0, needs the safety stack
     assert "SafetyPointGoal1-v0 is a Safety-Gymnasium task" in capsys.readouterr().err
     args = vars(R.parse_args(["--env", "PendulumSpeedLimit"]))
-    table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=1e-3, batch_size=256, learning_starts=500,
+    # Table 9's, and where it is silent WCSAC's command line: the multiplier at lr * lr_s (50), damp_s 10, softplus
+    table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=5e-2, damping=10.0, multiplier="softplus",
+                   batch_size=256, learning_starts=500,
                    hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0, buffer_size=1_000_000, tau=0.005,
                    cost_limit=25.0, risk_level=0.5, num_members=2, reset_interval=400_000, beta=50.0, gamma=0.99,
                    eval_interval=20_000)
@@ -670,3 +673,106 @@ def test_bad_input_from_the_command_line_is_one_line_and_writes_nothing(tmp_path
     r = run_cli("rde_wcsac", "--env", "HalfCheetahVelocity", cwd=tmp_path)
     assert r.returncode == 2 and "HalfCheetahSpeedLimit" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
+
+
+# ----------------------------------------------------------------------------- the multiplier WCSAC's code runs
+def test_the_multiplier_is_softplus_of_raw_stepped_by_adam_at_fifty_times_lr():
+    """WCSAC's command line: lambda = softplus(raw), Adam at lr * lr_s (lr_s 50). A first Adam step moves raw by
+    exactly its learning rate: up while the buffer's CVaR is over budget, down while under; lambda follows."""
+    ens = tiny(2, softplus=True)
+    assert torch.allclose(ens.multiplier(), torch.full((2,), 0.7)) and ens.lagrange.requires_grad
+    args = R.parse_args(["--env", "PendulumSpeedLimit"])
+    assert (args.multiplier, args.lambda_lr, args.damping) == ("softplus", 50 * args.lr, 10.0) == ("softplus", 5e-2,
+                                                                                                   10.0)
+    opt = R.make_optimizers(ens, 1e-3, args.lambda_lr)["lambda"]
+    raw = ens.lagrange.detach().clone()
+    R.multiplier_step(ens, opt, torch.tensor([[3.0] * 8, [1.0] * 8]), 2.0)  # member 0 over budget d = 2, 1 under
+    assert torch.allclose(ens.lagrange.detach() - raw, torch.tensor([5e-2, -5e-2]), rtol=1e-4)
+    assert torch.allclose(ens.multiplier(), torch.nn.functional.softplus(raw + torch.tensor([5e-2, -5e-2])))
+
+
+def test_the_damping_term_weakens_the_penalty_under_budget_and_strengthens_it_over(monkeypatch):
+    """WCSAC's actor penalty is (lambda - damp) * CVaR(s, pi(s)), damp = damp_s * mean(d - CVaR(s, a)) on the
+    buffer's (s, a): by hand for given damp, and wcsac_update hands actor_alpha_loss exactly that damp."""
+    ens = tiny(2, softplus=True)
+    obs = batch()[0]
+    torch.manual_seed(4)
+    plain, _ = R.actor_alpha_loss(ens, obs, -float(ACT))
+    torch.manual_seed(4)
+    damped, _ = R.actor_alpha_loss(ens, obs, -float(ACT), torch.tensor([0.3, -0.2]))
+    torch.manual_seed(4)
+    action, _, _ = ens.act(obs)
+    cvar_pi = ens.cvar(obs, action).mean(dim=-1).detach()  # [N]
+    assert torch.allclose(damped - plain, -torch.tensor([0.3, -0.2]) * cvar_pi, rtol=1e-4, atol=1e-6)
+    seen = {}
+    critic_loss, actor_alpha_loss = R.critic_loss, R.actor_alpha_loss
+
+    def critic_spy(*args):
+        seen["cvar"] = critic_loss(*args)[3]
+        return critic_loss(*args)
+
+    def actor_spy(ens, obs, target_entropy, damp):
+        seen["damp"] = damp
+        return actor_alpha_loss(ens, obs, target_entropy, damp)
+    monkeypatch.setattr(R, "critic_loss", critic_spy)
+    monkeypatch.setattr(R, "actor_alpha_loss", actor_spy)
+    R.wcsac_update(ens, R.make_optimizers(ens, 1e-3, 5e-2), batch(), 0.99, 0.005, -float(ACT), 2.5, 10.0)
+    expected = 10.0 * (2.5 - seen["cvar"]).mean(dim=-1)
+    assert torch.allclose(seen["damp"], expected) and (expected > 0).all()  # under budget d = 2.5: a weaker penalty
+
+
+def test_a_reset_restores_the_members_softplus_multiplier_and_its_adam_state():
+    ens = tiny(2, softplus=True)
+    opt = R.make_optimizers(ens, 1e-3, 5e-2)
+    for i in range(5):
+        R.wcsac_update(ens, opt, batch(seed=i), 0.99, 0.1, -float(ACT), 0.0, 10.0)  # d = 0: lambda climbs
+    assert (ens.multiplier() > 0.7).all()
+    other = ens.lagrange[0].item()
+    R.reset_member(ens, opt, 1)
+    assert math.isclose(ens.multiplier()[1].item(), 0.7, rel_tol=1e-6) and ens.lagrange[0].item() == other
+    state = opt["lambda"].state[ens.lagrange]
+    assert state["step"][1] == 0 and state["exp_avg"][1] == 0 and state["exp_avg_sq"][1] == 0 and state["step"][0] == 5
+
+
+# ----------------------------------------------------------------------------- the safety critics' error, measured
+class Costly(__import__("gymnasium").Env):
+    """A cost of 1 at every step, 10-step episodes (the time limit), observation (t / 10, 1): the discounted cost
+    met from the first state is sum_{t < 10} gamma^t."""
+
+    def __init__(self):
+        import gymnasium as gym
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.t = 0
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.array([0.0, 1.0], np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.array([self.t / 10, 1.0], np.float32), 0.0, False, False, {"cost": 1.0}
+
+
+__import__("gymnasium").register("RDETestCostly-v0", entry_point=Costly, max_episode_steps=10)
+
+
+def test_evaluations_log_the_discounted_cost_met_beside_the_critics_q_c_and_cvar_there(tmp_run):
+    R.main(["--env", "RDETestCostly-v0", "--hidden-size", "8", "--batch-size", "8", "--learning-starts", "20",
+            "--total-timesteps", "60", "--eval-interval", "30", "--eval-episodes", "2", "--num-members", "1",
+            "--reset-interval", "0", "--save-model", "--no-progress-bar", "--log-dir", tmp_run])
+    rows = read_csv(os.path.join(tmp_run, "evals.csv"))
+    assert [int(r["global_step"]) for r in rows] == [30, 60]
+    for r in rows:
+        assert math.isclose(float(r["discounted_cost"]), (1 - 0.99 ** 10) / (1 - 0.99), rel_tol=1e-9)
+        assert float(r["cost_mean"]) == 10.0
+    # the critic's values are those of the saved (last evaluated) agent at the first state and its mean action
+    saved = torch.load(os.path.join(tmp_run, "model.pt"), weights_only=False)
+    ens = R.Ensemble(1, 2, 1, 8, np.array([-1.0]), np.array([1.0]), 1.0, math.log(2), 0.5)
+    ens.load_state_dict(saved["ensemble"])
+    s0 = torch.tensor([[0.0, 1.0]])
+    a0 = ens.act(s0)[2][0]
+    assert math.isclose(float(rows[-1]["critic_qc"]), ens.qc(s0, a0)[0].item(), rel_tol=1e-5)
+    assert math.isclose(float(rows[-1]["critic_cvar"]), ens.cvar(s0, a0).item(), rel_tol=1e-5)
+    assert float(rows[-1]["critic_cvar"]) > float(rows[-1]["critic_qc"])  # alpha_risk 0.5: CVaR above the mean
