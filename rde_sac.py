@@ -841,9 +841,11 @@ class Threads:
     for a core another busy process holds: 11x slower beside one on 2 cores (docs/speed.md). The count does not
     change a run's numbers (the same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it instead."""
 
+    DEFAULT = torch.get_num_threads()  # torch's own count, read at import: a run may have changed it since
+
     def __init__(self, threads):
         env = os.environ.get("OMP_NUM_THREADS", "")
-        self.fixed, self.cores, self.last = threads or (int(env) if env.isdigit() else 0), torch.get_num_threads(), None
+        self.fixed, self.cores, self.last = threads or (int(env) if env.isdigit() else 0), self.DEFAULT, None
         torch.set_num_threads(self.fixed or self.cores)
         if not self.fixed and os.path.exists("/proc/stat"):
             self.last = self.read()

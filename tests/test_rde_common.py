@@ -218,7 +218,7 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
     import os
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
-    monkeypatch.setattr(R.torch, "get_num_threads", lambda: 4)  # torch's default here: the cap
+    monkeypatch.setattr(R.Threads, "DEFAULT", 4)  # torch's default here: the cap, whatever the last run set
     monkeypatch.setattr(os, "sysconf", lambda name: 100)
     monkeypatch.setattr(R.time, "sleep", lambda s: None)
     set_to = []
