@@ -1078,7 +1078,7 @@ class Threads:
         torch.set_num_threads(self.fixed or self.cores)
         if not self.fixed and os.path.exists("/proc/stat"):
             self.last = self.read()
-            time.sleep(0.2)
+            time.sleep(0.5)
             self.fit()
 
     @staticmethod
@@ -1092,11 +1092,15 @@ class Threads:
             return
         now = self.read()
         total, idle, own = (a - b for a, b in zip(now, self.last))
-        self.last = now
         seconds = total / os.sysconf("SC_CLK_TCK") / (os.cpu_count() or 1)  # wall time since the last look
-        if seconds > 0:
-            others = (total - idle) / os.sysconf("SC_CLK_TCK") / seconds - own / seconds  # cores others keep busy
-            torch.set_num_threads(max(1, min(self.cores, round(self.cores - others))))
+        if seconds < 0.5:  # a few clock ticks tell nothing: the next look is longer
+            return
+        self.last = now
+        others = (total - idle) / os.sysconf("SC_CLK_TCK") / seconds - own / seconds  # cores others keep busy
+        # One thread too many spins against the busy process and starves it (which hides it); one too few costs at
+        # most 1.5x: a process keeping over a quarter of a core busy costs a thread.
+        torch.set_num_threads(max(1, min(self.cores, self.cores - math.ceil(others - 0.25))))
+
 
 if __name__ == "__main__":
     main()

@@ -36,6 +36,10 @@ class ReportError(Exception):
     """Bad input (no runs, an unreadable folder or file): main prints it as one line and exits 1."""
 
 
+class CutLog(ReportError):
+    """A log whose last row was written in part (the run was stopped mid-write): that run is left out, named."""
+
+
 def parse_args(argv=None):
     p = Parser(prog="report.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -67,6 +71,8 @@ def parse_args(argv=None):
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.window is not None and args.window < 1:
         p.error(f"--window must be >= 1, got {args.window}")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        p.error(f"--out {args.out} is a file, not a folder: name a folder for the report")
     args.label_by = [k for k in args.label_by.split(",") if k]
     return args
 
@@ -104,7 +110,10 @@ def read_columns(path, required=(), optional=False):
         return {}
     try:
         with open(path, newline="") as f:
-            rows = list(csv.reader(f))
+            text = f.read()
+        if text and not text.endswith("\n"):  # the scripts end every row they write with one
+            raise CutLog(f"cannot read {path}: its last row is cut (written in part when the run stopped)")
+        rows = list(csv.reader(text.splitlines()))
         header, body = (rows[0], rows[1:]) if rows else ([], [])
         missing = [c for c in required if c not in header]
         if missing:
@@ -680,7 +689,12 @@ def plot_iqm(plt, path, algo, rows, ylabel, args):
 # ---------------------------------------------------------------------------------------------
 def load_runs(args):
     """The runs to report; every run folder left out is named on stderr with the reason, one line each."""
-    runs, kept = [load_run(d, args.label_by) for d in find_run_dirs(args.paths)], []
+    runs, kept = [], []
+    for d in find_run_dirs(args.paths):
+        try:
+            runs.append(load_run(d, args.label_by))
+        except CutLog as e:
+            print(f"report.py: left out {d}: {e}", file=sys.stderr)
     for r in runs:
         if not len(r["evals"]["global_step"]):
             why = "no evaluation yet (evals.csv has no rows)"
@@ -709,7 +723,10 @@ def write_text(path, text):
 
 def report(args):
     runs = load_runs(args)
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        raise ReportError(f"cannot write the report into {args.out} ({e.strerror})") from None
     plt = import_pyplot() if args.figures else None
     table = read_random_scores(args.random_scores) if args.random_scores else None
     randoms = {t: random_score(t, rs, table) for (t,), rs in group(runs, "task").items()}

@@ -225,12 +225,18 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
     monkeypatch.setattr(R.torch, "set_num_threads", set_to.append)
     before = torch.get_num_threads()
     try:
-        for others, own, expected in [(0.0, 1.0, 4), (1.0, 1.0, 3), (2.2, 0.5, 2), (4.0, 0.0, 1)]:
+        # (a busy process squeezed to 0.4 of a core by this one's threads still costs a thread)
+        for others, own, expected in [(0.0, 1.0, 4), (0.2, 1.0, 4), (0.4, 3.0, 3), (1.0, 1.0, 3), (2.2, 0.5, 2),
+                                      (4.0, 0.0, 1)]:
             # one second of wall time on 4 cores: 400 ticks, of which (others + own) * 100 busy
             readings = iter([(0, 0, 0.0), (400, 400 - round((others + own) * 100), own)])
             monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
             R.Threads(0)
             assert set_to[-1] == expected, (others, own)
+        readings = iter([(0, 0, 0.0), (40, 0, 0.0)])  # 0.1 s of wall time, all busy: too short a look to act on
+        monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
+        R.Threads(0)
+        assert set_to[-1] == 4  # torch's own count, set first, left as it was
         R.Threads(2)
         assert set_to[-1] == 2
         monkeypatch.setenv("OMP_NUM_THREADS", "1")

@@ -356,6 +356,33 @@ def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, mon
         "(or --no-figures for the tables alone)")
 
 
+def test_a_run_whose_last_row_was_cut_mid_write_is_left_out_and_named(hand_made, tmp_path, capsys):
+    """A run stopped while writing a row leaves it in part ("5000,1.2" of "5000,1.25,0.0\r\n"): that half row reads
+    as numbers, so the report must tell it by the missing line end, leave the run out and say why, with
+    --include-incomplete too."""
+    whole = write_run(hand_made / "task-a" / "half" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000},
+                      [(2500, 1.0), (5000, 1.25)])
+    path = os.path.join(whole, "evals.csv")
+    text = open(path, newline="").read()
+    open(path, "w", newline="").write(text[:text.rindex(",0.0")])  # the last row cut mid-number
+    out = str(tmp_path / "out")
+    for extra in ([], ["--include-incomplete"]):
+        REP.main([str(hand_made), "--out", out, "--no-figures", "--reps", "50", *extra])
+        err = capsys.readouterr().err.splitlines()
+        assert f"report.py: left out {os.path.normpath(whole)}: cannot read {path}: its last row is cut (written " \
+               "in part when the run stopped)" in err
+        assert not any("half" in r["dir"] for r in read_csv(os.path.join(out, "runs.csv")))
+
+
+def test_an_out_that_is_a_file_is_a_one_line_error_and_the_file_is_kept(hand_made, tmp_path):
+    notes = tmp_path / "README.md"
+    notes.write_text("the user's notes\n")
+    r = run_cli("report", str(hand_made), "--out", str(notes), "--no-figures")
+    assert r.returncode == 2 and r.stderr.strip() == f"report.py: error: --out {notes} is a file, not a folder: " \
+                                                     "name a folder for the report"
+    assert notes.read_text() == "the user's notes\n"
+
+
 def test_every_run_left_out_is_named_with_why(hand_made, tmp_path, capsys):
     cut = write_run(hand_made / "task-a" / "cut" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000}, [(500, 1.0)])
     fresh = write_run(hand_made / "task-a" / "fresh" / "s1", {"env": "task-a", **SR, "total_timesteps": 5000}, [])
