@@ -544,7 +544,7 @@ def main(argv=None):
                            rows={"progress": 0, "evals": 0, "resets": 0})
     if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
         loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizer, rb,
-                               args.checkpoint_interval, device)
+                               args.checkpoint_interval, loop)
     log = RunLog(args, device, loop, {
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", *STATS, "epsilon",
                      "oldest", *[f"p_select_{k}" for k in range(N)]],
@@ -787,10 +787,13 @@ def save_checkpoint(path, ens, optimizer, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval, device):
+def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval, fresh):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
     state = read_checkpoint(path, "rde_dqn", ens.num_members, checkpoint_interval)
+    if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
+        usage_error(f"{path} was written by another version of rde_dqn.py (its loop state differs); resume it "
+                    f"with that version")
     try:
         ens.load_state_dict(state["ensemble"])
         optimizer.load_state_dict(state["optimizer"])
@@ -807,6 +810,7 @@ def load_checkpoint(path, ens, optimizer, rb, checkpoint_interval, device):
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    device = fresh.stats_sum.device
     return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 

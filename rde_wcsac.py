@@ -559,7 +559,7 @@ def main(argv=None):
                            checkpointed_at=0, rows={"progress": 0, "evals": 0, "resets": 0})
     if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
         loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb,
-                               args.checkpoint_interval, device)
+                               args.checkpoint_interval, loop)
     log = RunLog(args, device, loop, {
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
                      "episodic_length", "SPS", *STATS, "oldest", *[f"alpha_{k}" for k in range(N)],
@@ -800,10 +800,13 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, device):
+def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, fresh):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
     state = read_checkpoint(path, "rde_wcsac", ens.num_members, checkpoint_interval)
+    if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
+        usage_error(f"{path} was written by another version of rde_wcsac.py (its loop state differs); resume it "
+                    f"with that version")
     try:
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
@@ -818,6 +821,7 @@ def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, device):
     torch.set_rng_state(state["rng"]["torch"])
     if state["rng"]["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+    device = fresh.stats_sum.device
     return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 

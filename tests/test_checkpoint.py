@@ -166,6 +166,7 @@ def test_an_interrupted_checkpoint_write_leaves_the_previous_one_usable(referenc
     ("other_script", "was not written by"),
     ("other_n", "members"),
     ("missing", "no checkpoint"),
+    ("older_loop", "was written by another version of"),
 ])
 def test_bad_checkpoints_exit_with_one_line_and_leave_the_folder_as_it_was(reference, tmp_path, damage, message):
     script, _ = reference
@@ -182,6 +183,10 @@ def test_bad_checkpoints_exit_with_one_line_and_leave_the_folder_as_it_was(refer
     elif damage == "other_n":
         state = torch.load(path, weights_only=False)
         state["num_members"] += 1
+        torch.save(state, path)
+    elif damage == "older_loop":  # a checkpoint of a version whose loop carried other fields
+        state = torch.load(path, weights_only=False)
+        del state["loop"]["ep_return"]
         torch.save(state, path)
     else:
         os.remove(path)
