@@ -867,11 +867,12 @@ class Threads:
             return
         now = self.read()
         total, idle, own = (a - b for a, b in zip(now, self.last))
-        seconds = total / os.sysconf("SC_CLK_TCK") / (os.cpu_count() or 1)  # wall time since the last look
+        hz = os.sysconf("SC_CLK_TCK")
+        seconds = total / hz / (os.cpu_count() or 1)  # wall time since the last look
         if seconds < 0.5:  # a few clock ticks tell nothing: the next look is longer
             return
         self.last = now
-        others = (total - idle) / os.sysconf("SC_CLK_TCK") / seconds - own / seconds  # cores others keep busy
+        others = ((total - idle) / hz - own) / seconds  # cores that other processes keep busy
         # One thread too many spins against the busy process and starves it (which hides it); one too few costs at
         # most 1.5x: a process keeping over a quarter of a core busy costs a thread.
         torch.set_num_threads(max(1, min(self.cores, self.cores - math.ceil(others - 0.25))))

@@ -731,7 +731,7 @@ def report(args):
     table = read_random_scores(args.random_scores) if args.random_scores else None
     randoms = {t: random_score(t, rs, table) for (t,), rs in group(runs, "task").items()}
     write_runs_csv(runs, args)
-    page = [f"# RDE report\n", f"{len(runs)} runs from {', '.join(args.paths)}: {len(randoms)} task(s), methods "
+    page = ["# RDE report\n", f"{len(runs)} runs from {', '.join(args.paths)}: {len(randoms)} task(s), methods "
             f"{', '.join(sorted({r['method'] for r in runs}, key=method_order))}.\n"]
     page += score_sections(runs, randoms, plt, args)
     page.append(collapse_section(runs, randoms, args))

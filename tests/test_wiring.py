@@ -274,6 +274,20 @@ def test_a_training_step_reads_no_tensor_into_python(script, tmp_path):
     assert counts[1] == counts[0]
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_thread_count_is_looked_at_again_at_every_progress_row(script, tmp_path, monkeypatch):
+    R = load(script)
+    fit, calls = R.Threads.fit, []
+
+    def spy(self):
+        calls.append(self)
+        return fit(self)
+    monkeypatch.setattr(R.Threads, "fit", spy)
+    run = str(tmp_path / "run")
+    R.main(tiny(script, "--total-timesteps", 500, "--eval-interval", 500, "--log-dir", run))
+    assert len(calls) == len(logs(run, "progress.csv")) >= 2 and len({id(c) for c in calls}) == 1
+
+
 # ----------------------------------------------------------------------------- a diverged run
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_diverged_run_stops_in_one_line_naming_step_member_and_quantity_and_keeps_its_logs(script, tmp_path):
