@@ -25,13 +25,16 @@ def mlp(sizes):
 
 
 def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64, batch_size=128, lr=2.5e-4,
-              gamma=0.99, target_update_interval=500, seed=0):
-    """DQN with rde_dqn.py's MLP (4 hidden layers), epsilon-greedy with the same linear schedule."""
+              gamma=0.99, target_update_interval=500, seed=0, hidden_sizes=None, huber=True, max_grad_norm=10.0):
+    """DQN with rde_dqn.py's MLP (4 hidden layers), epsilon-greedy with the same linear schedule. With
+    hidden_sizes=(120, 84), huber=False, max_grad_norm=None: the work of CleanRL's dqn.py (its MLP, MSE loss, no
+    gradient clipping), the yardstick of that script's own overhead."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = gym.make(env_id)
     obs_dim, num_actions = env.observation_space.shape[0], int(env.action_space.n)
-    q, q_target = mlp([obs_dim] + [hidden] * 4 + [num_actions]), mlp([obs_dim] + [hidden] * 4 + [num_actions])
+    sizes = [obs_dim, *(hidden_sizes or [hidden] * 4), num_actions]
+    q, q_target = mlp(sizes), mlp(sizes)
     q_target.load_state_dict(q.state_dict())
     optimizer = torch.optim.Adam(q.parameters(), lr=lr)
     capacity = learning_starts + steps
@@ -60,10 +63,11 @@ def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64,
             with torch.no_grad():
                 target = b_reward + gamma * (1 - b_done) * q_target(b_next).max(dim=1).values
             q_taken = q(b_obs).gather(1, b_action.unsqueeze(1)).squeeze(1)
-            loss = F.smooth_l1_loss(q_taken, target)
+            loss = (F.smooth_l1_loss if huber else F.mse_loss)(q_taken, target)
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(q.parameters(), 10.0)
+            if max_grad_norm:
+                nn.utils.clip_grad_norm_(q.parameters(), max_grad_norm)
             optimizer.step()
             if t % target_update_interval == 0:
                 q_target.load_state_dict(q.state_dict())

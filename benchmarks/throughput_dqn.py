@@ -6,10 +6,21 @@ settings alternate round by round.
 
     python benchmarks/throughput_dqn.py              # about 8 minutes on 2 CPU cores
     python benchmarks/throughput_dqn.py --rounds 1 --no-memory
+
+With --cleanrl DIR (a checkout of github.com/vwxyzjn/cleanrl) the CartPole table adds CleanRL's own cleanrl/dqn.py,
+run by --cleanrl-python (an environment with CleanRL's requirements: torch, gymnasium 0.29.1, tyro, tensorboard),
+and the plain loop doing CleanRL's work (its 120-84 MLP, MSE loss, no gradient clipping), so that each script's
+overhead over the same work reads off beside the raw steps per second. CleanRL's rate is computed from its printed
+SPS lines (steps since its start over time since its start) as the steps between the first and the last line
+after learning starts over the time between them.
 """
 import argparse
 import os
+import re
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -53,6 +64,19 @@ def buffer_memory(n, device):
     return rss_mib() - before, held, stacked_twice, add_us
 
 
+def cleanrl_sps(checkout, python, steps, learning_starts=1000):
+    """Steps per second of CleanRL's dqn.py on CartPole-v1 after learning starts, at the plain loop's settings."""
+    out = subprocess.run([python, os.path.join(checkout, "cleanrl", "dqn.py"), "--env-id", "CartPole-v1",
+                          "--total-timesteps", str(learning_starts + steps + 1), "--learning-starts",
+                          str(learning_starts), "--batch-size", "128", "--train-frequency", "1",
+                          "--target-network-frequency", "500", "--buffer-size", "50000", "--no-cuda"],
+                         cwd=tempfile.mkdtemp(prefix="cleanrl_"), env={**os.environ, "PYTHONPATH": checkout},
+                         capture_output=True, text=True, check=True).stdout
+    sps = [int(x) for x in re.findall(r"^SPS: (\d+)$", out, re.M)]  # one at each step 1100, 1200, ... (of 100)
+    first, last = learning_starts + 100, learning_starts + 100 * len(sps)
+    return (last - first) / (last / sps[-1] - first / sps[0])
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3000, help="CartPole steps after learning starts, per measurement")
@@ -60,6 +84,8 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
     p.add_argument("--memory", action=argparse.BooleanOptionalAction, default=True,
                    help="also fill a 1e5-transition Atari buffer and report its resident memory")
+    p.add_argument("--cleanrl", metavar="DIR", help="a CleanRL checkout: add its dqn.py to the CartPole table")
+    p.add_argument("--cleanrl-python", default=sys.executable, help="the Python that runs CleanRL's dqn.py")
     args = p.parse_args(argv)
     device = torch.device("cpu")
     print(f"# rde_dqn.py throughput: {machine_line(device)}", flush=True)
@@ -67,10 +93,25 @@ def main(argv=None):
     def cartpole(name):
         if name == "plain":
             return plain_dqn(steps=args.steps)
+        if name == "plain (CleanRL's work)":
+            return plain_dqn(steps=args.steps, hidden_sizes=(120, 84), huber=False, max_grad_norm=None)
+        if name == "CleanRL":
+            return cleanrl_sps(args.cleanrl, args.cleanrl_python, args.steps)
         return script_sps(R, CARTPOLE + ["--total-timesteps", str(1000 + args.steps)], 1000)
-    sps = rounds_table(cartpole, ["plain", "rde_dqn"], args.rounds)
+    names = ["plain", "rde_dqn"] + (["plain (CleanRL's work)", "CleanRL"] if args.cleanrl else [])
+    sps = rounds_table(cartpole, names, args.rounds)
     print(f"\n## N = 1 against a plain-torch DQN loop: CartPole-v1, 4 x 64 MLP, batch 128, RR 1, {args.steps} steps")
     print_against_plain(sps, "rde_dqn")
+    if args.cleanrl:
+        print(f"\n## against CleanRL's dqn.py (its 120-84 MLP, MSE loss, no clipping; same task, batch, schedule)")
+        print(f"{'round':>6} {'rde_dqn':>8} {'CleanRL':>8} {'rde_dqn/CleanRL':>16} {'plain':>7} "
+              f"{'plain(CleanRL work)':>20} {'rde_dqn/plain':>14} {'CleanRL/plain(its work)':>24}")
+        rounds = [dict(zip(names, r)) for r in zip(*(sps[n] for n in names))]
+        for i, r in [*enumerate(rounds, start=1), ("median", {n: statistics.median(sps[n]) for n in names})]:
+            print(f"{i:>6} {r['rde_dqn']:>8.1f} {r['CleanRL']:>8.1f} {r['rde_dqn'] / r['CleanRL']:>16.2f} "
+                  f"{r['plain']:>7.1f} {r[names[2]]:>20.1f} {r['rde_dqn'] / r['plain']:>14.2f} "
+                  f"{r['CleanRL'] / r[names[2]]:>24.2f}", flush=True)
+        print("# the median row: each column's median over rounds, its ratios of those medians")
     print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
     rate = matmul_rate(256, 256)
     print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
