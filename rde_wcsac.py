@@ -74,6 +74,9 @@ def arguments():
       "CVaR (WCSAC's command line: damp_s 10)")
     g("--multiplier", choices=["softplus", "projected"], default="softplus",
       help="lambda = softplus(raw), as WCSAC's code trains it, or projected dual ascent on lambda >= 0 (ours)")
+    g("--cost-head", choices=["linear", "softplus"], default="linear",
+      help="the safety critic's mean Q_c: linear, as WCSAC's, or softplus(.) >= 0 (ours: a fix for the critic's "
+           "underestimation, docs/safe)")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
     g("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
     g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
@@ -155,9 +158,10 @@ class Ensemble(nn.Module):
     temperatures and Lagrange multipliers."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
-                 risk_level, softplus=True):
+                 risk_level, softplus=True, cost_head="linear"):
         super().__init__()
         self.num_members, self.alpha_init, self.softplus = num_members, alpha_init, softplus
+        self.nonnegative_cost = cost_head == "softplus"  # --cost-head
         self.lambda_init = math.log(math.expm1(lambda_init)) if softplus else lambda_init  # the raw value
         self.cvar_weight = cvar_weight(risk_level)
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
@@ -220,6 +224,8 @@ class Ensemble(nn.Module):
         """Mean Q_c and variance V_c of the discounted cost, each [N, B] ([B] with `member`), as `q`."""
         out = forward_mlp(self.safety_target if target else self.safety, self.pairs(obs, action), member)
         mean, var = out.squeeze(-1).unbind(-2)
+        if self.nonnegative_cost:  # ours (--cost-head softplus): a sum of costs >= 0 cannot be negative
+            mean = F.softplus(mean)
         # WCSAC clamps softplus(.) to [1e-8, 1e8]; adding the floor instead keeps the gradient alive below it.
         return mean, (F.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
 
@@ -549,7 +555,8 @@ def main(argv=None):
     args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init, args.lambda_init, args.risk_level, args.multiplier == "softplus").to(device)
+                   args.alpha_init, args.lambda_init, args.risk_level, args.multiplier == "softplus",
+                   args.cost_head).to(device)
     optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.

@@ -784,3 +784,33 @@ def test_evaluations_log_the_discounted_cost_met_beside_the_critics_q_c_and_cvar
     assert math.isclose(float(rows[-1]["critic_qc"]), ens.qc(s0, a0)[0].item(), rel_tol=1e-5)
     assert math.isclose(float(rows[-1]["critic_cvar"]), ens.cvar(s0, a0).item(), rel_tol=1e-5)
     assert float(rows[-1]["critic_cvar"]) > float(rows[-1]["critic_qc"])  # alpha_risk 0.5: CVaR above the mean
+
+
+def test_the_softplus_cost_head_is_the_linear_heads_q_c_through_softplus_and_never_negative():
+    """--cost-head softplus (ours): Q_c = softplus(the linear head's output), the variance head unchanged; what the
+    critic loss, the CVaR and the multiplier read. Same weights, so the two heads differ in that map alone."""
+    torch.manual_seed(0)
+    linear = R.Ensemble(2, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5)
+    softplus = R.Ensemble(2, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5, cost_head="softplus")
+    softplus.load_state_dict(linear.state_dict())
+    obs, action = batch()[0], batch()[1]
+    (m_lin, v_lin), (m_soft, v_soft) = linear.qc(obs, action), softplus.qc(obs, action)
+    assert (m_lin < 0).any() and (m_soft > 0).all()
+    assert torch.allclose(m_soft, torch.nn.functional.softplus(m_lin)) and torch.equal(v_soft, v_lin)
+    assert torch.allclose(softplus.cvar(obs, action), m_soft + softplus.cvar_weight * v_soft.sqrt())
+    _, _, qc_loss, cvar = R.critic_loss(softplus, batch(), 0.99)
+    assert (cvar > 0).all() and torch.isfinite(qc_loss).all()
+
+
+def test_a_run_with_the_softplus_cost_head_records_it_and_its_critic_never_goes_negative(tmp_run):
+    R.main(["--env", "RDETestCostly-v0", "--hidden-size", "8", "--batch-size", "8", "--learning-starts", "20",
+            "--total-timesteps", "60", "--eval-interval", "30", "--eval-episodes", "1", "--num-members", "1",
+            "--reset-interval", "0", "--cost-head", "softplus", "--save-model", "--no-progress-bar",
+            "--log-dir", tmp_run])
+    assert json.load(open(os.path.join(tmp_run, "config.json")))["cost_head"] == "softplus"
+    logged = float(read_csv(os.path.join(tmp_run, "evals.csv"))[-1]["critic_qc"])
+    s0 = torch.tensor([[0.0, 1.0]])  # the stand-in task's first state: the value logged is the softplus head's
+    for head, same in [("softplus", True), ("linear", False)]:
+        ens = R.Ensemble(1, 2, 1, 8, np.array([-1.0]), np.array([1.0]), 1.0, math.log(2), 0.5, cost_head=head)
+        ens.load_state_dict(torch.load(os.path.join(tmp_run, "model.pt"), weights_only=False)["ensemble"])
+        assert math.isclose(logged, ens.qc(s0, ens.act(s0)[2][0])[0].item(), rel_tol=1e-5) == same
