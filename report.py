@@ -556,16 +556,19 @@ def eval_matrix(runs, column):
     return steps, values
 
 
-def progress_matrix(runs, column, points=200):
-    """Runs x a common grid of env steps, each run's cumulative progress.csv column (0 at step 0)
-    interpolated onto it."""
+def progress_matrix(runs, column, points=200, cumulative=True):
+    """Runs x a common grid of env steps, each run's progress.csv column interpolated onto it (a cumulative
+    one from 0 at step 0; another from its first row on, NaN before it)."""
     grid = np.linspace(0, max(r["total"] for r in runs), points + 1)[1:]
     values = np.full((len(runs), len(grid)), np.nan)
     for i, r in enumerate(runs):
         p = r["progress"]
         ok = np.isfinite(p.get(column, np.array([])))
         if ok.any():
-            values[i] = np.interp(grid, np.r_[0.0, p["global_step"][ok]], np.r_[0.0, p[column][ok]])
+            steps, column_values = p["global_step"][ok], p[column][ok]
+            if cumulative:
+                steps, column_values = np.r_[0.0, steps], np.r_[0.0, column_values]
+            values[i] = np.interp(grid, steps, column_values, left=np.nan)
             values[i, grid > r["total"]] = np.nan
     return grid, values
 
@@ -614,6 +617,50 @@ def plot_curves(plt, path, task, rr, by_method, args):
     fig.tight_layout()
     fig.savefig(path, dpi=args.dpi)
     plt.close(fig)
+
+
+def plot_critic(plt, path, task, rr, by_method, args):
+    """Safe runs: what steers the multiplier. The discounted cost met from the evaluation episodes' first states
+    against the safety critic's Q_c and CVaR there (evals.csv); the critic's CVaR on the training minibatches
+    against the per-step budget d, which the multiplier compares (progress.csv 'cvar'); lambda, the mean over
+    members (progress.csv lambda_k). Mean over seeds; dashed lines at resets."""
+    panels = [("cost-to-go from the first state", "discounted cost"),
+              ("CVaR on the minibatches vs budget d", "discounted cost"), ("lambda (mean over members)", "lambda")]
+    fig, axes = plt.subplots(1, 3, figsize=(13.8, 3.4), squeeze=False)
+    with quiet():  # a step no seed has logged yet is NaN: no line there
+        for label, runs in by_method.items():
+            critic_lines(axes[0], label, runs, colour_of(label, list(by_method)))
+    for budget in sorted({float(r["config"]["cost_budget"]) for rs in by_method.values() for r in rs
+                          if r["config"].get("cost_budget") is not None}):
+        axes[0][1].axhline(budget, color="black", lw=1.0, ls="--", label=f"d = {budget:.3g}")
+    for ax, (title, ylabel) in zip(axes[0], panels):
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{task} (RR {rr_text(rr)}): {title}", fontsize=9)
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=args.dpi)
+    plt.close(fig)
+
+
+def critic_lines(axes, label, runs, c):
+    """One method's lines of plot_critic's three panels, means over its seeds."""
+    with_critic = [r for r in runs if "critic_cvar" in r["evals"]]
+    for column, ls, name in [("discounted_cost", "-", "met"), ("critic_cvar", "--", "critic CVaR"),
+                             ("critic_qc", ":", "critic Q_c")] if with_critic else []:
+        steps, values = eval_matrix(with_critic, column)
+        axes[0].plot(steps, np.nanmean(values, axis=0), color=c, ls=ls, lw=1.3, label=f"{label}: {name}")
+    for r in runs:
+        lambdas = [v for k, v in r["progress"].items() if re.fullmatch(r"lambda_\d+", k)]
+        if lambdas:
+            r["progress"]["lambda_mean"] = np.mean(lambdas, axis=0)
+    for ax, column in [(axes[1], "cvar"), (axes[2], "lambda_mean")]:
+        grid, values = progress_matrix(runs, column, cumulative=False)
+        ax.plot(grid, np.nanmean(values, axis=0), color=c, lw=1.3, label=label)
+        for s in np.unique(np.concatenate([r["resets"] for r in runs])):
+            ax.axvline(s, color=c, ls=(0, (3, 2)), lw=1.0, alpha=0.75)
 
 
 def binned_p_select(progress, num_members, total, bins):
@@ -946,6 +993,13 @@ def figure_sections(runs, plt, args):
         name = f"curves_{slug(task)}_rr{rr_text(rr)}.png"
         plot_curves(plt, os.path.join(args.out, name), task, rr, by_method, args)
         page.append(f"![{task} RR {rr_text(rr)}]({name})\n")
+        if any("critic_cvar" in r["evals"] or "lambda_0" in r["progress"] for r in rs):
+            name = f"critic_{slug(task)}_rr{rr_text(rr)}.png"
+            plot_critic(plt, os.path.join(args.out, name), task, rr, by_method, args)
+            page.append("The safety critic and the multiplier: the discounted cost met from the evaluation "
+                        "episodes' first states (solid) against the critic's CVaR (dashed) and Q_c (dotted) there; "
+                        "the critic's CVaR on the training minibatches against the budget d the multiplier "
+                        f"compares it with; lambda, the mean over members.\n\n![critic {task}]({name})\n")
     ensembles = [(k, g) for k, g in sorted(group(runs, "task", "rr", "method").items())
                  if int(g[0]["config"]["num_members"]) > 1 and any("p_select_0" in r["progress"] for r in g)]
     if ensembles:

@@ -602,3 +602,36 @@ def _has_matplotlib():
         return True
     except ImportError:
         return False
+
+
+def test_safe_runs_get_the_critic_figure_with_the_logged_cost_to_go_critic_and_lambda(tmp_path, monkeypatch):
+    """report.py plots what steers the multiplier from the scripts' own columns: evals.csv's discounted_cost,
+    critic_cvar and critic_qc, progress.csv's cvar against config's cost_budget, and the members' mean lambda."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+    run = write_run(tmp_path / "runs" / "rw", {"env": "SafetyPointGoal1-v0", **WCSAC_KEYS, **RDE, "cost_budget": 0.5},
+                    [(500, 10.0, 5.0), (1000, 20.0, 3.0)], resets=[(700, 0)],
+                    progress=[{"global_step": 500, "episodic_return": 1.0, "cumulative_cost": 4.0, "cvar": 0.2,
+                               "lambda_0": 1.0, "lambda_1": 3.0},
+                              {"global_step": 1000, "episodic_return": 2.0, "cumulative_cost": 6.0, "cvar": 0.4,
+                               "lambda_0": 2.0, "lambda_1": 6.0}])
+    with open(os.path.join(run, "evals.csv"), "w", newline="") as f:
+        f.write("global_step,return_mean,return_std,cost_mean,cost_std,discounted_cost,critic_qc,critic_cvar\n"
+                "500,10.0,0.0,5.0,0.0,4.0,-1.0,0.5\n1000,20.0,0.0,3.0,0.0,2.5,0.5,1.5\n")
+    saved, savefig = {}, matplotlib.figure.Figure.savefig
+
+    def capture(fig, path, *args, **kwargs):
+        saved[os.path.basename(path)] = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata()))
+                                         for ax in fig.axes for line in ax.lines}
+        return savefig(fig, path, *args, **kwargs)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", capture)
+    out = tmp_path / "out"
+    REP.main([str(tmp_path / "runs"), "--out", str(out), "--reps", "100"])
+    lines = saved["critic_SafetyPointGoal1-v0_rr1.png"]
+    assert lines["RDE+WCSAC: met"] == ([500, 1000], [4.0, 2.5])
+    assert lines["RDE+WCSAC: critic CVaR"] == ([500, 1000], [0.5, 1.5])
+    assert lines["RDE+WCSAC: critic Q_c"] == ([500, 1000], [-1.0, 0.5])
+    assert set(lines["d = 0.5"][1]) == {0.5}
+    grid, lam = [np.array(v) for v in lines["RDE+WCSAC"]]  # the last panel's: the lambda curve
+    assert np.allclose(lam[grid >= 500], np.interp(grid[grid >= 500], [500, 1000], [2.0, 4.0]))  # mean of members
+    assert "](critic_SafetyPointGoal1-v0_rr1.png)" in (out / "report.md").read_text()
