@@ -59,6 +59,9 @@ def arguments():
     g("--reset-interval", type=integer, default=400_000,
       help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
     g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
+    g("--prime-updates", type=integer, default=0, help="not the paper's: a burst of this many extra gradient steps "
+      "when learning starts, on the first transitions alone (Nikishin et al. 2022, Sec. 3's heavy priming), which "
+      "the schedule (grad_step, resets) does not count; 0 = none")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
     g("--eval-interval", type=integer, default=10_000, help="environment steps between evaluations")
     g("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
@@ -435,6 +438,9 @@ def main(argv=None):
             next_obs, reward, terminated, truncated, _ = env.step(action)
             rb.add(obs, action, reward, next_obs, terminated)
             obs, loop.ep_return, loop.ep_length = next_obs, loop.ep_return + float(reward), loop.ep_length + 1
+            if t == args.learning_starts + 1:  # --prime-updates (off by default): the priming burst, uncounted
+                for _ in range(args.prime_updates):
+                    sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau, target_entropy)
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
             while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
                 loop.stats_sum += sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
@@ -492,8 +498,8 @@ def parse_args(argv=None):
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not args.replay_ratio > 0:
         p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
-        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
+    if min(args.reset_interval, args.learning_starts, args.checkpoint_interval, args.prime_updates) < 0:
+        p.error("--reset-interval, --learning-starts, --checkpoint-interval and --prime-updates must be >= 0")
     if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.alpha_init > 0):
         p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
     args.env_id = resolve_env_id(args.env, p.error)

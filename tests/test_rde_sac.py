@@ -293,11 +293,32 @@ def test_sac_sr_sac_and_rde_sac_flag_settings_run(tmp_run, flags, method, member
     assert len(read_csv(os.path.join(tmp_run, "evals.csv"))) == 1
 
 
+def test_prime_updates_is_one_burst_when_learning_starts_that_the_schedule_does_not_count(tmp_run, monkeypatch):
+    """--prime-updates K (Nikishin et al.'s priming): K extra sac_update calls, all at step learning_starts + 1 on
+    the transitions stored so far, before the schedule's first; grad_step, resets and the RR schedule unchanged."""
+    calls, update = [], R.sac_update
+
+    def counted(ens, optimizers, batch, *args):
+        calls.append(len(batch[0]))
+        return update(ens, optimizers, batch, *args)
+    monkeypatch.setattr(R, "sac_update", counted)
+    sizes = []
+    monkeypatch.setattr(R.ReplayBuffer, "sample", lambda rb, n, s=R.ReplayBuffer.sample: sizes.append(rb.size) or
+                        s(rb, n))
+    R.main(TINY + ["--total-timesteps", "600", "--eval-interval", "600", "--reset-interval", "800",
+                   "--num-members", "2", "--prime-updates", "50", "--log-dir", tmp_run])
+    assert len(calls) == 50 + 400 and sizes[:51] == [201] * 51 and sizes[51] == 202  # the burst, then RR 1
+    assert int(read_csv(os.path.join(tmp_run, "progress.csv"))[-1]["grad_step"]) == 400
+    assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "resets.csv"))] == [400]
+    assert json.load(open(os.path.join(tmp_run, "config.json")))["prime_updates"] == 50
+
+
 # ----------------------------------------------------------------------------- bad input
 @pytest.mark.parametrize("flags, message", [
     (["--env", "no-such-task"], "unknown environment 'no-such-task'"),
     (["--env", "CartPole-v1"], "no continuous action space"),
     (["--replay-ratio", "0"], "--replay-ratio must be > 0"),
+    (["--prime-updates", "-1"], "--prime-updates must be >= 0"),
     (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
     (["--num-members", "0"], "--num-members must be >= 1"),
     (["--reset-interval", "-5"], "must be >= 0"),
