@@ -54,6 +54,9 @@ def parse_args(argv=None):
                    help="IQM scores: divided by the base algorithm X at RR 1 (Fig. 2a-b), (score - random) / "
                         "(X at RR 1 - random), or raw returns (Fig. 2c, MiniGrid)")
     p.add_argument("--last-evals", type=int, default=1, help="a run's score is the mean of its last K evaluations")
+    p.add_argument("--score", choices=["final", "auc"], default="final",
+                   help="a run's score: its final evaluations (--last-evals), or the area under its evaluation curve "
+                        "divided by the steps it spans (its mean return over the run, trapezoidal)")
     p.add_argument("--collapse-below", type=float, default=0.5, help="a reset whose retention is below this collapsed")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (bands and intervals)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
@@ -338,9 +341,13 @@ def retention_per_reset(steps, returns, reset_steps, low, high, window=None):
     return rows
 
 
-def run_score(run, last_evals):
-    returns = run["evals"]["return_mean"]
-    return float(np.mean(returns[-last_evals:])) if len(returns) else math.nan
+def run_score(run, args):
+    steps, returns = run["evals"]["global_step"], run["evals"]["return_mean"]
+    if not len(returns):
+        return math.nan
+    if args.score == "auc" and len(returns) > 1:
+        return float(np.sum((returns[1:] + returns[:-1]) / 2 * np.diff(steps)) / (steps[-1] - steps[0]))
+    return float(np.mean(returns[-1:] if args.score == "auc" else returns[-args.last_evals:]))
 
 
 def base_normalisers(algo, tasks, scores, randoms, mode):
@@ -791,7 +798,7 @@ def report(args):
 def write_runs_csv(runs, args):
     fields = ["dir", "algo", "method", "task", "rr", "seed", "total", "complete"]
     write_csv(os.path.join(args.out, "runs.csv"),
-              [{**{k: r[k] for k in fields}, "resets": len(r["resets"]), "score": run_score(r, args.last_evals)}
+              [{**{k: r[k] for k in fields}, "resets": len(r["resets"]), "score": run_score(r, args)}
                for r in runs], fields + ["resets", "score"])
 
 
@@ -803,7 +810,7 @@ IQM_LABELS = {"raw": "IQM of evaluation return", "base": "IQM of return / {X} at
 def score_sections(runs, randoms, plt, args):
     """Per base algorithm X: the score table (beside the paper's tables where the runs cover their cells), the
     IQM table and figure, and the cost table of safe runs; scores.csv, iqm.csv, iqm.md and paper.csv for all."""
-    scores = {key: [run_score(r, args.last_evals) for r in rs]
+    scores = {key: [run_score(r, args) for r in rs]
               for key, rs in group(runs, "task", "method", "rr").items()}
     paper = read_paper_scores()
     page, score_rows, iqm_rows, iqm_texts, paper_rows = [], [], [], [], []
@@ -818,7 +825,7 @@ def score_sections(runs, randoms, plt, args):
         rows, task_rows, normalised = per_task_rows(algo, tasks, cols, scores, maps)
         iqm_row, mean_row, algo_iqm = aggregate_rows(algo, cols, normalised, args)
         text = score_text(algo, header, rows + [iqm_row, mean_row], notes, ylabel, args)
-        algo_paper = paper_comparison(algo_runs, paper, args)
+        algo_paper = paper_comparison(algo_runs, paper, args) if args.score == "final" else []
         if algo_paper:
             text += "\n" + paper_text(algo_paper, args)
         write_text(os.path.join(args.out, f"scores_{algo}.md"), text)
@@ -883,7 +890,10 @@ def aggregate_rows(algo, cols, normalised, args):
 
 def score_text(algo, header, rows, notes, ylabel, args):
     score = "last evaluation" if args.last_evals == 1 else f"mean of its last {args.last_evals} evaluations"
-    text = (f"## {algo}: final evaluation return per task\n\nMean over seeds of each run's {score}; the best of each "
+    what = "final evaluation return"
+    if args.score == "auc":
+        score, what = "area under its evaluation curve over the steps it spans (its mean return)", "area under the curve"
+    text = (f"## {algo}: {what} per task\n\nMean over seeds of each run's {score}; the best of each "
             f"row in bold. IQM and Mean rows: {ylabel.replace('IQM of ', '')}.\n\n" + md_table(header, rows))
     return text + "\n" + "\n".join(f"- {n}" for n in notes) + "\n" if notes else text
 

@@ -635,3 +635,16 @@ def test_safe_runs_get_the_critic_figure_with_the_logged_cost_to_go_critic_and_l
     grid, lam = [np.array(v) for v in lines["RDE+WCSAC"]]  # the last panel's: the lambda curve
     assert np.allclose(lam[grid >= 500], np.interp(grid[grid >= 500], [500, 1000], [2.0, 4.0]))  # mean of members
     assert "](critic_SafetyPointGoal1-v0_rr1.png)" in (out / "report.md").read_text()
+
+
+def test_score_auc_is_the_trapezoidal_area_under_the_evaluation_curve_over_its_span(tmp_path):
+    root = tmp_path / "runs"
+    write_run(root / "a", {}, [(1000, 0.0), (2000, 10.0), (4000, 10.0)])  # area 5 * 1000 + 10 * 2000 over 3000
+    write_run(root / "b", {}, [(1000, 0.0), (2000, 40.0), (4000, 0.0)])  # 20 * 1000 + 20 * 2000 over 3000
+    out = tmp_path / "out"
+    REP.main([str(root), "--out", str(out), "--score", "auc", "--no-figures", "--reps", "100"])
+    text = (out / "scores_SAC.md").read_text()
+    assert "area under the curve per task" in text
+    assert [float(r["score"]) for r in read_csv(out / "runs.csv")] == pytest.approx([25000 / 3000, 60000 / 3000])
+    REP.main([str(root), "--out", str(tmp_path / "final"), "--no-figures", "--reps", "100"])
+    assert [float(r["score"]) for r in read_csv(tmp_path / "final" / "runs.csv")] == [10.0, 0.0]
