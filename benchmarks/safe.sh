@@ -1,19 +1,21 @@
 #!/usr/bin/env bash
 # The safe part of the mini-reproduction (Sec. 5, Fig. 6): WCSAC, SR+WCSAC and RDE+WCSAC on Safety Gym's
 # PointGoal1 (Safety-Gymnasium's SafetyPointGoal1-v0, on the safety stack: bash setup_safety.sh), 3 seeds, at
-# RR 1, with resets far more frequent than Table 9's and smaller networks, so that it fits in about 55 minutes
-# on 2 CPU cores (3264 s on 2026-12-14). Then report.py (on the main stack, which has matplotlib) writes docs/safe/:
-# test return, test cost with the cost limit and cumulative training cost with the limit's allowance, resets
-# marked (Fig. 6's rows).
+# RR 1, with resets far more frequent than Table 9's and smaller networks: once as WCSAC's code runs it (part
+# mini, about 55 minutes on 2 CPU cores: 3264 s on 2026-12-14 with the multiplier of that day), once with our
+# fix for the cost critic (part fix, as long), and one 200k-step run each of WCSAC and RDE+WCSAC (part long,
+# about 40 and 65 minutes on one core). Then report.py (on the main stack, which has matplotlib) writes docs/safe/:
+# test return, test cost with the cost limit, cumulative training cost with the limit's allowance, the critic's
+# error beside lambda, resets marked (Fig. 6's rows); docs/safe/long/ for the long runs.
 #
-#   bash benchmarks/safe.sh                              # runs under runs/safe-mini, report into docs/safe
-#   SEEDS="1" bash benchmarks/safe.sh                    # one seed: a quick look
+#   bash benchmarks/safe.sh                              # runs under runs/safe, report into docs/safe
+#   PARTS=mini SEEDS="1" bash benchmarks/safe.sh         # one part, one seed: a quick look
 # Runs already complete are skipped (sweep.py), so an interrupted reproduction continues where it stopped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}  # main stack: sweep, report
 SAFETY_PYTHON=${SAFETY_PYTHON:-.venv-safety/bin/python}
-ROOT=${ROOT:-runs/safe-mini}
+ROOT=${ROOT:-runs/safe}
 OUT=${OUT:-docs/safe}
 SEEDS=${SEEDS:-1 2 3}
 WORKERS=${WORKERS:-2}
@@ -26,11 +28,26 @@ export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} MUJOCO_GL=disable
 # member is reset as often as SR's one agent, 3 times in the run (Table 9's runs: 5).
 RESET=20000
 FLAGS=(--total-timesteps 60000 --hidden-size 64 --batch-size 128 --eval-interval 5000 --eval-episodes 3)
+# Parts: mini   the three methods, 3 seeds, as WCSAC's code runs them (the defaults: softplus multiplier at 50 x lr,
+#               damping 10, the linear cost head), under $ROOT/authors;
+#        fix    the same with our fix for the cost critic's underestimation (--cost-head softplus), under $ROOT/fix;
+#        long   WCSAC and RDE+WCSAC, one seed, 200k steps, the defaults, T_reset 100000 (RDE resets every 50k),
+#               under $ROOT/long: does the episode cost approach the limit with time?
+PARTS=${PARTS:-mini fix long}
 start=$(date +%s)
 status=0
-# shellcheck disable=SC2086  # SEEDS is a list
-"$PYTHON" sweep.py --suite safe --envs SafetyPointGoal1-v0 --seeds $SEEDS --root "$ROOT" --reset-interval "$RESET" \
-  --python "$SAFETY_PYTHON" --run --workers "$WORKERS" -- "${FLAGS[@]}" || status=1
+sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
+  local root=$1 reset=$2 seeds=$3 methods=$4
+  shift 4
+  # shellcheck disable=SC2086  # SEEDS and METHODS are lists
+  "$PYTHON" sweep.py --suite safe --envs SafetyPointGoal1-v0 --seeds $seeds --methods $methods --root "$root" \
+    --reset-interval "$reset" --python "$SAFETY_PYTHON" --run --workers "$WORKERS" -- "$@" || status=1
+}
+[[ " $PARTS " == *" mini "* ]] && sweep "$ROOT/authors" "$RESET" "$SEEDS" "X SR+X RDE+X" "${FLAGS[@]}"
+[[ " $PARTS " == *" fix "* ]] && sweep "$ROOT/fix" "$RESET" "$SEEDS" "X SR+X RDE+X" "${FLAGS[@]}" --cost-head softplus
+[[ " $PARTS " == *" long "* ]] && sweep "$ROOT/long" 100000 1 "X RDE+X" "${FLAGS[@]}" --total-timesteps 200000 \
+  --eval-interval 10000
 echo "safe.sh: runs took $(( $(date +%s) - start )) s" >&2
-"$PYTHON" report.py "$ROOT" --out "$OUT" --window 5000 || status=1
+"$PYTHON" report.py "$ROOT/authors" "$ROOT/fix" --label-by cost_head --out "$OUT" --window 5000 || status=1
+[ -d "$ROOT/long" ] && { "$PYTHON" report.py "$ROOT/long" --out "$OUT/long" --window 10000 || status=1; }
 exit $status

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The primacy-bias claim at a scale 2 CPU cores can run (the paper's Fig. 2: the base agent loses sample
+# efficiency as the replay ratio grows, a reset recovers it, RDE recovers it without collapses). Two parts:
+#   pilot  one seed each of the base agent (SAC, one member, no reset) in the candidate settings, to find one
+#          where the agent is clearly hurt: RR 1 against RR 8, and RR 1 with and without a priming burst
+#          (--prime-updates: Nikishin et al. 2022, Sec. 3). Only the base agent: the pilot picks the setting,
+#          not the winner.
+#   study  in the setting the pilot picked (fixed below before the study was run): SAC at RR 1, and SAC, SR+SAC
+#          and RDE+SAC in the hurt setting, 3 seeds each; then report.py writes docs/primacy/.
+#
+#   bash benchmarks/primacy.sh                  # both parts (run folders under runs/primacy)
+#   PARTS=study SEEDS="1" bash benchmarks/primacy.sh
+# Runs already complete are skipped (sweep.py), so an interrupted study continues where it stopped.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-$([ -x .venv/bin/python ] && echo .venv/bin/python || echo python)}
+ROOT=${ROOT:-runs/primacy}
+OUT=${OUT:-docs/primacy}
+SEEDS=${SEEDS:-1 2 3}
+WORKERS=${WORKERS:-2}
+PARTS=${PARTS:-pilot study}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # one thread per run: WORKERS runs share the cores
+
+# DMC cheetah-run (a paper task, Table 5), 30k env steps, 1000 random steps first, an evaluation of 3 episodes every
+# 2000 steps. Networks: 256 units and batch 256 (Table 4: 1024 and 1024) where the run is at RR 1; the RR 8 pair
+# uses 64 units and batch 128, since at 256 one RR 8 run takes about 45 minutes on one core here.
+TASK=cheetah-run
+PILOT_TASKS="cheetah-run finger-spin"  # finger-spin: a task SAC learns within the pilot's 30k steps
+FLAGS=(--total-timesteps 30000 --learning-starts 1000 --eval-interval 2000 --eval-episodes 3)
+BIG=(--hidden-size 256 --batch-size 256)
+SMALL=(--hidden-size 64 --batch-size 128)
+PRIME=50000  # Nikishin et al. 2022, Sec. 3: 1e5 updates on the first 100 transitions; here 5e4 on the first 1000
+status=0
+if [[ " $PARTS " == *" pilot "* ]]; then  # three sweeps, at most two at a time (a core each)
+  "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 1 --seeds 1 --root "$ROOT/pilot" \
+    --run --workers 1 -- "${FLAGS[@]}" "${BIG[@]}" || status=1
+  ( "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 --seeds 1 \
+      --root "$ROOT/pilot-small-primed" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" --prime-updates "$PRIME" &&
+    "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 8 --seeds 1 \
+      --root "$ROOT/pilot-small" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" ) &
+  small=$!
+  "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 1 --seeds 1 --root "$ROOT/pilot-primed" \
+    --run --workers 1 -- "${FLAGS[@]}" "${BIG[@]}" --prime-updates "$PRIME" || status=1
+  wait $small || status=1
+fi
+exit $status
