@@ -31,16 +31,35 @@ BIG=(--hidden-size 256 --batch-size 256)
 SMALL=(--hidden-size 64 --batch-size 128)
 PRIME=50000  # Nikishin et al. 2022, Sec. 3: 1e5 updates on the first 100 transitions; here 5e4 on the first 1000
 status=0
-if [[ " $PARTS " == *" pilot "* ]]; then  # three sweeps, at most two at a time (a core each)
+if [[ " $PARTS " == *" pilot "* ]]; then  # run on 2026-12-16: two sweeps at a time, a core each
   "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 1 --seeds 1 --root "$ROOT/pilot" \
     --run --workers 1 -- "${FLAGS[@]}" "${BIG[@]}" || status=1
-  ( "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 --seeds 1 \
-      --root "$ROOT/pilot-small-primed" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" --prime-updates "$PRIME" &&
-    "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 8 --seeds 1 \
-      --root "$ROOT/pilot-small" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" ) &
-  small=$!
   "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 1 --seeds 1 --root "$ROOT/pilot-primed" \
     --run --workers 1 -- "${FLAGS[@]}" "${BIG[@]}" --prime-updates "$PRIME" || status=1
-  wait $small || status=1
+  "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 --seeds 1 \
+    --root "$ROOT/pilot-small-primed" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" --prime-updates "$PRIME" ||
+    status=1
+  "$PYTHON" sweep.py --suite dmc --envs $PILOT_TASKS --methods X --replay-ratios 1 --seeds 1 \
+    --root "$ROOT/pilot-small" --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" || status=1
+  "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 8 --seeds 1 --root "$ROOT/pilot-small" \
+    --run --workers 1 -- "${FLAGS[@]}" "${SMALL[@]}" || status=1
+fi
+# The study, fixed after the pilot and before any SR or RDE run: priming, with the small networks (at RR 8 the base
+# agent learned faster than at RR 1 within 30k steps; priming hurt it at both sizes, and the small ones cost a fifth).
+# SAC unprimed, then SAC, SR+SAC and RDE+SAC primed, RR 1, seeds 1-3. T_reset 10000 gradient steps: SR+SAC resets
+# at 10k, 20k (and 30k, after the last evaluation), RDE+SAC's two members in turn every 5k.
+STUDY_RESET=10000
+if [[ " $PARTS " == *" study "* ]]; then
+  # shellcheck disable=SC2086  # SEEDS is a list
+  "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X --replay-ratios 1 --seeds $SEEDS \
+    --root "$ROOT/study/unprimed" --run --workers "$WORKERS" -- "${FLAGS[@]}" "${SMALL[@]}" || status=1
+  # shellcheck disable=SC2086
+  "$PYTHON" sweep.py --suite dmc --envs "$TASK" --methods X SR+X RDE+X --replay-ratios 1 --seeds $SEEDS \
+    --reset-interval "$STUDY_RESET" --root "$ROOT/study/primed" --run --workers "$WORKERS" -- "${FLAGS[@]}" \
+    "${SMALL[@]}" --prime-updates "$PRIME" || status=1
+  for score in final auc; do  # final return and area under the curve; raw returns (one task)
+    "$PYTHON" report.py "$ROOT/study" --label-by prime_updates --normalise raw --score "$score" --window 4000 \
+      --out "$OUT/$score" $([ "$score" = auc ] && echo --no-figures) || status=1
+  done
 fi
 exit $status

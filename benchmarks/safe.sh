@@ -48,6 +48,24 @@ sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
 [[ " $PARTS " == *" long "* ]] && sweep "$ROOT/long" 100000 1 "X RDE+X" "${FLAGS[@]}" --total-timesteps 200000 \
   --eval-interval 10000
 echo "safe.sh: runs took $(( $(date +%s) - start )) s" >&2
+# The columns of every run's progress.csv that back docs/safe's claims (episode cost, lambda, the critic's CVaR on
+# the minibatches), small enough to commit: $OUT/progress/<part>_<method>_seed<k>.csv.
+"$PYTHON" - "$ROOT" "$OUT/progress" <<'PY' || status=1
+import csv, glob, json, os, sys
+root, out = sys.argv[1:]
+os.makedirs(out, exist_ok=True)
+for path in sorted(glob.glob(os.path.join(root, "*", "**", "progress.csv"), recursive=True)):
+    run = os.path.dirname(path)
+    config = json.load(open(os.path.join(run, "config.json")))
+    rows = list(csv.DictReader(open(path)))
+    keep = [k for k in (rows[0] if rows else []) if k in ("global_step", "episodic_return", "episodic_cost",
+            "cumulative_cost", "cvar") or k.startswith("lambda_")]
+    name = f"{os.path.relpath(run, root).split(os.sep)[0]}_{config['method']}_seed{config['seed']}.csv"
+    with open(os.path.join(out, name), "w", newline="") as f:
+        w = csv.DictWriter(f, keep, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+PY
 "$PYTHON" report.py "$ROOT/authors" "$ROOT/fix" --label-by cost_head --out "$OUT" --window 5000 || status=1
 [ -d "$ROOT/long" ] && { "$PYTHON" report.py "$ROOT/long" --out "$OUT/long" --window 10000 || status=1; }
 exit $status
