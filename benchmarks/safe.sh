@@ -57,6 +57,9 @@ os.makedirs(out, exist_ok=True)
 for path in sorted(glob.glob(os.path.join(root, "*", "**", "progress.csv"), recursive=True)):
     run = os.path.dirname(path)
     config = json.load(open(os.path.join(run, "config.json")))
+    evals = list(csv.DictReader(open(os.path.join(run, "evals.csv"))))
+    if not evals or int(evals[-1]["global_step"]) != config["total_timesteps"]:
+        continue  # an unfinished run backs nothing
     rows = list(csv.DictReader(open(path)))
     keep = [k for k in (rows[0] if rows else []) if k in ("global_step", "episodic_return", "episodic_cost",
             "cumulative_cost", "cvar") or k.startswith("lambda_")]
@@ -66,6 +69,10 @@ for path in sorted(glob.glob(os.path.join(root, "*", "**", "progress.csv"), recu
         w.writeheader()
         w.writerows(rows)
 PY
-"$PYTHON" report.py "$ROOT/authors" "$ROOT/fix" --label-by cost_head --out "$OUT" --window 5000 || status=1
+roots=()
+for part in authors fix; do [ -d "$ROOT/$part" ] && roots+=("$ROOT/$part"); done
+# both heads: split by cost_head (then the IQM's base, WCSAC, carries the label too: raw returns)
+split=(); [ ${#roots[@]} -gt 1 ] && split=(--label-by cost_head --normalise raw)
+"$PYTHON" report.py "${roots[@]}" "${split[@]}" --out "$OUT" --window 5000 || status=1
 [ -d "$ROOT/long" ] && { "$PYTHON" report.py "$ROOT/long" --out "$OUT/long" --window 10000 || status=1; }
 exit $status
