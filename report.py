@@ -659,12 +659,11 @@ def critic_lines(axes, label, runs, c):
                              ("critic_qc", ":", "critic Q_c")] if with_critic else []:
         steps, values = eval_matrix(with_critic, column)
         axes[0].plot(steps, np.nanmean(values, axis=0), color=c, ls=ls, lw=1.3, label=f"{label}: {name}")
-    for r in runs:
+    def with_lambda_mean(r):  # a copy: the run's own progress columns stay as read
         lambdas = [v for k, v in r["progress"].items() if re.fullmatch(r"lambda_\d+", k)]
-        if lambdas:
-            r["progress"]["lambda_mean"] = np.mean(lambdas, axis=0)
-    for ax, column in [(axes[1], "cvar"), (axes[2], "lambda_mean")]:
-        grid, values = progress_matrix(runs, column, cumulative=False)
+        return {**r, "progress": {**r["progress"], **({"lambda_mean": np.mean(lambdas, axis=0)} if lambdas else {})}}
+    for ax, column, rs in [(axes[1], "cvar", runs), (axes[2], "lambda_mean", [with_lambda_mean(r) for r in runs])]:
+        grid, values = progress_matrix(rs, column, cumulative=False)
         ax.plot(grid, np.nanmean(values, axis=0), color=c, lw=1.3, label=label)
         for s in np.unique(np.concatenate([r["resets"] for r in runs])):
             ax.axvline(s, color=c, ls=(0, (3, 2)), lw=1.0, alpha=0.75)
