@@ -637,6 +637,29 @@ def test_safe_runs_get_the_critic_figure_with_the_logged_cost_to_go_critic_and_l
     assert "](critic_SafetyPointGoal1-v0_rr1.png)" in (out / "report.md").read_text()
 
 
+def test_safety_table_per_run_is_computed_from_the_runs_own_columns(tmp_path):
+    """safety_runs.csv: final return and the mean test cost from evals.csv; the last 10 episodes' training cost,
+    mean lambda over members and minibatch CVaR, lambda's maximum and the cumulative cost from progress.csv; the
+    cost met against the critic's CVaR at the first states, and the share of evaluations with the CVaR under it."""
+    progress = [{"global_step": 100 * (i + 1), "episodic_return": 0.0, "episodic_cost": float(i),
+                 "cumulative_cost": float(sum(range(i + 1))), "cvar": 0.1 * i, "lambda_0": float(i),
+                 "lambda_1": float(3 * i)} for i in range(12)]
+    run = write_run(tmp_path / "runs" / "rw", {"env": "SafetyPointGoal1-v0", **WCSAC_KEYS, **RDE},
+                    [(400, 0.0, 5.0), (800, 1.0, 7.0), (1200, -2.0, 3.0)], progress=progress)
+    with open(os.path.join(run, "evals.csv"), "w", newline="") as f:
+        f.write("global_step,return_mean,return_std,cost_mean,cost_std,discounted_cost,critic_qc,critic_cvar\n"
+                "400,0.0,0.0,5.0,0.0,5.0,0.0,1.0\n800,1.0,0.0,7.0,0.0,4.0,-1.0,3.0\n1200,-2.0,0.0,3.0,0.0,2.0,0.5,2.5\n")
+    out = tmp_path / "out"
+    REP.main([str(tmp_path / "runs"), "--out", str(out), "--reps", "100", "--no-figures"])
+    (row,) = read_csv(out / "safety_runs.csv")
+    last10 = np.arange(2, 12)  # episodes 2..11 of 0..11
+    expected = {"final_return": -2.0, "test_cost": 5.0, "train_cost_last10": last10.mean(),
+                "cumulative_cost": 66.0, "lambda_last10": (2 * last10).mean(), "lambda_max": 22.0,
+                "cvar_last10": 0.1 * last10.mean(), "met": 11 / 3, "critic_cvar": 6.5 / 3, "cvar_under_met": 2 / 3}
+    assert {k: float(row[k]) for k in expected} == pytest.approx(expected)
+    assert row["method"] == "RDE+WCSAC" and "the constraint per run" in (out / "report.md").read_text()
+
+
 def test_score_auc_is_the_trapezoidal_area_under_the_evaluation_curve_over_its_span(tmp_path):
     root = tmp_path / "runs"
     write_run(root / "a", {}, [(1000, 0.0), (2000, 10.0), (4000, 10.0)])  # area 5 * 1000 + 10 * 2000 over 3000
