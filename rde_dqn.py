@@ -223,37 +223,48 @@ class Ensemble(nn.Module):
 class EnsembleAdam(torch.optim.Optimizer):
     """torch.optim.Adam over parameters whose dim 0 is the member, with a bias-correction step count per member of
     every parameter, so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's.
-    One pass of torch._foreach_* ops updates all parameters and members."""
+    The parameters, their gradients and the state live in flat tensors, each parameter's a view of them: a step is
+    a dozen ops on whole tensors, not a dozen per parameter. Build it once the parameters are on their device; its
+    zero_grad zeroes the gradients in place (they stay views)."""
+    STATE = ["exp_avg", "exp_avg_sq", "bias_correction1", "bias_correction2"]  # the last two: 1 - beta^step
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
+        self.flatten()
+
+    @torch.no_grad()
+    def flatten(self):
+        (group,) = self.param_groups
+        params, N = group["params"], group["params"][0].shape[0]
+        self.flat = {"param": torch.cat([p.flatten() for p in params])}
+        self.flat.update({key: torch.zeros_like(self.flat["param"]) for key in ["grad", *self.STATE]})
+        self.flat["step"] = torch.zeros(len(params), N, dtype=torch.float64, device=params[0].device)  # exact counts
+        views = {key: [v.view_as(p) for v, p in zip(value.split([p.numel() for p in params]), params)]
+                 for key, value in self.flat.items() if key != "step"}
+        self.grads, self.views = views["grad"], []  # self.views: each parameter's state, load_state_dict's target
+        for j, p in enumerate(params):
+            p.data, p.grad = views["param"][j], views["grad"][j]
+            self.views.append({"step": self.flat["step"][j], **{key: views[key][j] for key in self.STATE}})
+            self.state[p] = dict(self.views[j])
+
+    def zero_grad(self, set_to_none=True):
+        """All gradients to 0 in one op; they stay attached, as views of the flat gradient, whatever set_to_none."""
+        self.flat["grad"].zero_()
+        for p, g in zip(self.param_groups[0]["params"], self.grads):
+            p.grad = g
 
     @torch.no_grad()
     def step(self):
-        for group in self.param_groups:
-            (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-            params = [p for p in group["params"] if p.grad is not None]
-            for p in params:
-                if not self.state[p]:
-                    self.state[p].update(step=torch.zeros(p.shape[0], dtype=torch.float64, device=p.device),
-                                         exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p))
-            if not params:
-                continue
-            states, per_member = [self.state[p] for p in params], [(-1,) + (1,) * (p.dim() - 1) for p in params]
-            exp_avg, exp_avg_sq = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            torch._foreach_add_([s["step"] for s in states], 1)
-            step = torch.stack([s["step"] for s in states])  # [params, N], float64: exact counts, as torch's
-            step_size = (-lr / (1 - beta1 ** step)).to(params[0].dtype)
-            bias2_sqrt = (1 - beta2 ** step).sqrt_().to(params[0].dtype)
-            torch._foreach_lerp_(exp_avg, [p.grad for p in params], 1 - beta1)
-            torch._foreach_mul_(exp_avg_sq, beta2)
-            torch._foreach_addcmul_(exp_avg_sq, [p.grad for p in params], [p.grad for p in params], value=1 - beta2)
-            # p += step_size * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), step_size = -lr / (1 - beta1^t)
-            denom = torch._foreach_sqrt(exp_avg_sq)
-            torch._foreach_div_(denom, [b.view(shape) for b, shape in zip(bias2_sqrt, per_member)])
-            torch._foreach_add_(denom, eps)
-            torch._foreach_div_(denom, [s.view(shape) for s, shape in zip(step_size, per_member)])
-            torch._foreach_addcdiv_(params, exp_avg, denom)
+        (group,), f = self.param_groups, self.flat
+        (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
+        f["step"] += 1
+        f["bias_correction1"].mul_(beta1).add_(1 - beta1)  # 1 - beta^t from 1 - beta^(t-1); 0 at t = 0
+        f["bias_correction2"].mul_(beta2).add_(1 - beta2)
+        f["exp_avg"].lerp_(f["grad"], 1 - beta1)
+        f["exp_avg_sq"].mul_(beta2).addcmul_(f["grad"], f["grad"], value=1 - beta2)
+        # p -= lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), as torch.optim.Adam
+        denom = f["exp_avg_sq"].sqrt().div_(f["bias_correction2"].sqrt()).add_(eps).mul_(f["bias_correction1"])
+        f["param"].addcdiv_(f["exp_avg"], denom, value=-lr)
 
     step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
 
@@ -264,11 +275,18 @@ class EnsembleAdam(torch.optim.Optimizer):
             for value in self.state[p].values():
                 value[k] = 0
 
+    @torch.no_grad()
     def load_state_dict(self, state_dict):
-        """torch's, then every state tensor onto its parameter's device (torch leaves 'step' where it was loaded)."""
+        """torch's, then the loaded state copied into the flat tensors (torch's load makes new ones); a state saved
+        without bias corrections (before 2026-12-16) gets them from its step counts."""
         super().load_state_dict(state_dict)
-        for p, state in self.state.items():
-            state.update({key: value.to(p.device) for key, value in state.items()})
+        for p, views in zip(self.param_groups[0]["params"], self.views):
+            loaded, self.state[p] = self.state[p], dict(views)
+            for key, value in loaded.items():
+                views[key].copy_(value)
+            for j, beta in enumerate(self.param_groups[0].get("betas", ()), start=1):
+                if f"bias_correction{j}" not in loaded:  # 1 - beta^step
+                    views[f"bias_correction{j}"].copy_((1 - beta ** views["step"]).view((-1,) + (1,) * (p.dim() - 1)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -430,35 +448,28 @@ def linear_schedule(start_e, end_e, duration, t):
 # (EnsembleAdam above, or Table 8's RMSprop), losses [N] (one per member), shapes [N, B] throughout.
 class EnsembleRMSprop(EnsembleAdam):
     """torch.optim.RMSprop (alpha 0.99, eps 1e-8, no momentum, not centred; Table 8's MiniGrid optimizer) over
-    parameters with the member as dim 0, in one foreach pass. Its one state, the running mean of g^2, is what
-    EnsembleAdam's `reset_member` zeroes: that member's next step is a fresh RMSprop's."""
+    parameters with the member as dim 0, on EnsembleAdam's flat tensors. Its one state, the running mean of g^2,
+    is what EnsembleAdam's `reset_member` zeroes (with the step count): that member's next step is a fresh
+    RMSprop's."""
+    STATE = ["square_avg"]
 
     def __init__(self, params, lr, alpha=0.99, eps=1e-8):
         torch.optim.Optimizer.__init__(self, params, dict(lr=lr, alpha=alpha, eps=eps))
+        self.flatten()
 
     @torch.no_grad()
     def step(self):
-        for group in self.param_groups:
-            alpha, lr, eps = group["alpha"], group["lr"], group["eps"]
-            params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            for p in params:
-                if not self.state[p]:
-                    self.state[p]["square_avg"] = torch.zeros_like(p)
-            grads, square_avg = [p.grad for p in params], [self.state[p]["square_avg"] for p in params]
-            torch._foreach_mul_(square_avg, alpha)
-            torch._foreach_addcmul_(square_avg, grads, grads, value=1 - alpha)
-            denom = torch._foreach_sqrt(square_avg)
-            torch._foreach_add_(denom, eps)
-            torch._foreach_addcdiv_(params, grads, denom, value=-lr)
+        (group,), f = self.param_groups, self.flat
+        f["step"] += 1  # unused by the step, counted as torch's RMSprop counts it
+        f["square_avg"].mul_(group["alpha"]).addcmul_(f["grad"], f["grad"], value=1 - group["alpha"])
+        f["param"].addcdiv_(f["grad"], f["square_avg"].sqrt().add_(group["eps"]), value=-group["lr"])
 
     step.hooked = True  # bare, as EnsembleAdam's
 
 
 def make_optimizer(ens, name, lr):
-    """One optimizer over the whole Q-network, one foreach pass per step; its state is per parameter and member,
-    so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
+    """One optimizer over the whole Q-network, a few ops on its flat tensors per step; its state is per parameter
+    and member, so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
     return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
 
 
@@ -489,7 +500,7 @@ STATS = ["q_loss", "q_value"]  # dqn_update's, per member, in progress.csv
 def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
     """One gradient step of every member. Returns detached per-member STATS [2, N] (no host sync)."""
     loss, q = dqn_loss(ens, batch, gamma)
-    optimizer.zero_grad(set_to_none=True)
+    optimizer.zero_grad()
     loss.sum().backward()
     clip_grad_norm_per_member(optimizer.param_groups[0]["params"], max_grad_norm)  # the Q-network's, as a list
     optimizer.step()

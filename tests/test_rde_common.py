@@ -189,9 +189,55 @@ def test_ensemble_adam_state_follows_its_parameters_device_after_a_load(R):
     loaded = R.EnsembleAdam([moved], lr=1e-3)
     loaded.load_state_dict(saved)
     state = loaded.state[moved]
-    assert set(state) == {"step", "exp_avg", "exp_avg_sq"}
+    assert set(state) == {"step", "exp_avg", "exp_avg_sq", "bias_correction1", "bias_correction2"}
     assert all(value.device == moved.device for value in state.values()), {k: v.device for k, v in state.items()}
     assert state["step"].dtype == torch.float64  # exact counts survive the move
+
+
+def test_ensemble_adam_holds_its_parameters_and_gradients_in_one_flat_tensor_each(R):
+    """The parameters and gradients are views of the flat tensors that the step works on: a write to a parameter
+    reaches the optimizer, a backward reaches its flat gradient, also after a zero_grad(set_to_none=True)."""
+    w, b = torch.nn.Parameter(torch.randn(2, 3, 4)), torch.nn.Parameter(torch.randn(2, 4))
+    opt = R.EnsembleAdam([w, b], lr=1e-2)
+    assert opt.flat["param"].shape == (32,)
+    with torch.no_grad():
+        w[1, 2, 3] = 7.0
+    assert opt.flat["param"][23] == 7.0  # w first, member by member
+    opt.zero_grad(set_to_none=True)
+    (w[1].sum() + 2 * b[0].sum()).backward()
+    assert torch.equal(opt.flat["grad"], torch.tensor([0.0] * 12 + [1.0] * 12 + [2.0] * 4 + [0.0] * 4))
+    before = opt.flat["param"].clone()
+    opt.step()
+    assert torch.equal((opt.flat["param"] - before) != 0, opt.flat["grad"] != 0)  # what carried a gradient moved
+    assert torch.equal(torch.cat([w.detach().flatten(), b.detach().flatten()]), opt.flat["param"])
+
+
+def test_ensemble_adam_resumes_a_state_saved_without_bias_corrections_as_torch_adam_would(R):
+    """Checkpoints written before the bias corrections were kept hold torch's keys only (step counts, moments):
+    loaded, the corrections come from the counts, and the next steps are torch.optim.Adam's from that state."""
+    torch.manual_seed(0)
+    w = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    ref = torch.optim.Adam([w.detach()[0].clone().requires_grad_(True)], lr=1e-2)
+    opt = R.EnsembleAdam([w], lr=1e-2)
+    for _ in range(7):
+        for o, x in [(opt, w), (ref, ref.param_groups[0]["params"][0])]:
+            o.zero_grad()
+            (x.sin().sum() * 3).backward()
+            o.step()
+    saved = opt.state_dict()
+    for state in saved["state"].values():
+        del state["bias_correction1"], state["bias_correction2"]
+    w2 = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        w2.copy_(w)
+    loaded = R.EnsembleAdam([w2], lr=1e-2)
+    loaded.load_state_dict(saved)
+    for _ in range(3):
+        for o, x in [(loaded, w2), (ref, ref.param_groups[0]["params"][0])]:
+            o.zero_grad()
+            (x.sin().sum() * 3).backward()
+            o.step()
+    assert torch.allclose(w2[0], ref.param_groups[0]["params"][0], rtol=1e-9, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- the copies stay copies
