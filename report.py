@@ -921,14 +921,15 @@ def cost_text(algo, safe_runs, header, tasks, cols):
             "cumulative cost of all training episodes at the end of the run.\n\n" + md_table(header, rows))
 
 
-SAFETY_FIELDS = ["task", "rr", "method", "seed", "final_return", "test_cost", "train_cost_last10", "cumulative_cost",
-                 "lambda_last10", "lambda_max", "cvar_last10", "met", "critic_cvar", "cvar_under_met"]
+SAFETY_FIELDS = ["task", "rr", "method", "seed", "final_return", "test_cost", "train_cost_last10",
+                 "train_cost_2nd_half", "cumulative_cost", "lambda_last10", "lambda_max", "cvar_last10", "met",
+                 "critic_cvar", "cvar_under_met"]
 
 
 def safety_rows(run, last=10):
     """One safe run from its own logs: the final test return; the test cost per episode, mean over evaluations;
     the training cost per episode and the members' mean lambda and the minibatch CVaR over the last `last`
-    episodes (lambda's maximum over the run); the discounted cost met from the evaluations' first states and the
+    episodes (lambda's maximum over the run), and the training cost per episode over the run's second half; the discounted cost met from the evaluations' first states and the
     critic's CVaR there, means over evaluations, and the fraction of evaluations where the CVaR was under it."""
     e, p = run["evals"], run["progress"]
     lam = np.mean([v for k, v in p.items() if re.fullmatch(r"lambda_\d+", k)] or [np.full(len(p["global_step"]),
@@ -938,6 +939,7 @@ def safety_rows(run, last=10):
     return {"task": run["task"], "rr": rr_text(run["rr"]), "method": run["method"], "seed": run["seed"],
             "final_return": float(e["return_mean"][-1]), "test_cost": float(np.mean(e["cost_mean"])),
             "train_cost_last10": float(np.mean(p["episodic_cost"][tail])),
+            "train_cost_2nd_half": float(np.mean(p["episodic_cost"][p["global_step"] > run["total"] / 2])),
             "cumulative_cost": float(p["cumulative_cost"][-1]), "lambda_last10": float(np.mean(lam[tail])),
             "lambda_max": float(np.max(lam)), "cvar_last10": float(np.mean(p["cvar"][tail])) if "cvar" in p else None,
             "met": float(np.mean(met)) if met is not None else None,
@@ -951,15 +953,16 @@ def safety_text(algo, safe_runs, args):
                   key=lambda r: (r["task"], r["rr"], method_order(r["method"]), str(r["seed"])))
     write_csv(os.path.join(args.out, "safety_runs.csv"), rows, SAFETY_FIELDS)
     header = ["Task", "RR", "Method", "seed", "final test return", "test cost / episode", "training cost / "
-              "episode, last 10", "cumulative training cost", "lambda, last 10 (max)", "minibatch CVaR, last 10",
+              "episode, last 10", "training cost / episode, 2nd half", "cumulative training cost", "lambda, last 10 (max)", "minibatch CVaR, last 10",
               "cost-to-go met / critic CVaR at the first state", "evaluations with CVaR < met"]
     cells = [[r["task"], r["rr"], r["method"], r["seed"], fmt(r["final_return"], 2), fmt(r["test_cost"], 1),
-              fmt(r["train_cost_last10"], 1), fmt(r["cumulative_cost"], 0),
+              fmt(r["train_cost_last10"], 1), fmt(r["train_cost_2nd_half"], 1), fmt(r["cumulative_cost"], 0),
               f"{fmt(r['lambda_last10'], 2)} ({fmt(r['lambda_max'], 2)})", fmt(r["cvar_last10"], 2),
               f"{fmt(r['met'], 2)} / {fmt(r['critic_cvar'], 2)}", fmt(r["cvar_under_met"], 2)] for r in rows]
     return (f"## {algo}: the constraint per run\n\nFrom each run's own logs: test cost and the critic at the "
             "evaluations' first states (evals.csv, means over evaluations), training cost, lambda (mean over "
-            "members) and the critic's CVaR on the minibatches over the last 10 training episodes (progress.csv)."
+            "members) and the critic's CVaR on the minibatches over the last 10 training episodes, training cost over the "
+            "second half of the run (progress.csv)."
             f"\n\n" + md_table(header, cells))
 
 

@@ -654,6 +654,7 @@ def test_safety_table_per_run_is_computed_from_the_runs_own_columns(tmp_path):
     (row,) = read_csv(out / "safety_runs.csv")
     last10 = np.arange(2, 12)  # episodes 2..11 of 0..11
     expected = {"final_return": -2.0, "test_cost": 5.0, "train_cost_last10": last10.mean(),
+                "train_cost_2nd_half": np.arange(6, 12).mean(),  # episodes ending after step 600 of 1200
                 "cumulative_cost": 66.0, "lambda_last10": (2 * last10).mean(), "lambda_max": 22.0,
                 "cvar_last10": 0.1 * last10.mean(), "met": 11 / 3, "critic_cvar": 6.5 / 3, "cvar_under_met": 2 / 3}
     assert {k: float(row[k]) for k in expected} == pytest.approx(expected)
