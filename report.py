@@ -652,6 +652,12 @@ def plot_critic(plt, path, task, rr, by_method, args):
     plt.close(fig)
 
 
+def lambda_mean(progress):
+    """The members' mean lambda per progress row (progress.csv lambda_k), or None where the run logs none."""
+    lambdas = [v for k, v in progress.items() if re.fullmatch(r"lambda_\d+", k)]
+    return np.mean(lambdas, axis=0) if lambdas else None
+
+
 def critic_lines(axes, label, runs, c):
     """One method's lines of plot_critic's three panels, means over its seeds."""
     with_critic = [r for r in runs if "critic_cvar" in r["evals"]]
@@ -660,8 +666,8 @@ def critic_lines(axes, label, runs, c):
         steps, values = eval_matrix(with_critic, column)
         axes[0].plot(steps, np.nanmean(values, axis=0), color=c, ls=ls, lw=1.3, label=f"{label}: {name}")
     def with_lambda_mean(r):  # a copy: the run's own progress columns stay as read
-        lambdas = [v for k, v in r["progress"].items() if re.fullmatch(r"lambda_\d+", k)]
-        return {**r, "progress": {**r["progress"], **({"lambda_mean": np.mean(lambdas, axis=0)} if lambdas else {})}}
+        lam = lambda_mean(r["progress"])
+        return {**r, "progress": {**r["progress"], **({"lambda_mean": lam} if lam is not None else {})}}
     for ax, column, rs in [(axes[1], "cvar", runs), (axes[2], "lambda_mean", [with_lambda_mean(r) for r in runs])]:
         grid, values = progress_matrix(rs, column, cumulative=False)
         ax.plot(grid, np.nanmean(values, axis=0), color=c, lw=1.3, label=label)
@@ -932,8 +938,8 @@ def safety_rows(run, last=10):
     episodes (lambda's maximum over the run), and the training cost per episode over the run's second half; the discounted cost met from the evaluations' first states and the
     critic's CVaR there, means over evaluations, and the fraction of evaluations where the CVaR was under it."""
     e, p = run["evals"], run["progress"]
-    lam = np.mean([v for k, v in p.items() if re.fullmatch(r"lambda_\d+", k)] or [np.full(len(p["global_step"]),
-                                                                                          np.nan)], axis=0)
+    lam = lambda_mean(p)
+    lam = np.full(len(p["global_step"]), np.nan) if lam is None else lam
     tail = slice(-last, None)
     met, cvar = e.get("discounted_cost"), e.get("critic_cvar")
     return {"task": run["task"], "rr": rr_text(run["rr"]), "method": run["method"], "seed": run["seed"],
