@@ -241,12 +241,13 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam(torch.optim.Optimizer):
-    """torch.optim.Adam over parameters whose dim 0 is the member, with a bias-correction step count per member of
-    every parameter, so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's.
-    The parameters, their gradients and the state live in flat tensors, each parameter's a view of them: a step is
-    a dozen ops on whole tensors, not a dozen per parameter. Build it once the parameters are on their device; its
-    zero_grad zeroes the gradients in place (they stay views)."""
-    STATE = ["exp_avg", "exp_avg_sq", "bias_correction1", "bias_correction2"]  # the last two: 1 - beta^step
+    """torch.optim.Adam over parameters whose dim 0 is the member, with a step count per member of every parameter,
+    so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's. The parameters,
+    their gradients and the state live in flat tensors, each parameter's a view of them; a step is one call of
+    torch's fused Adam kernel (torch.optim.Adam(fused=True)'s) over a block per (parameter, member), each block
+    with its own step count. Build it once the parameters are on their device; its zero_grad zeroes the gradients
+    in place (they stay views)."""
+    STATE = ["exp_avg", "exp_avg_sq"]
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
@@ -258,14 +259,17 @@ class EnsembleAdam(torch.optim.Optimizer):
         params, N = group["params"], group["params"][0].shape[0]
         self.flat = {"param": torch.cat([p.flatten() for p in params])}
         self.flat.update({key: torch.zeros_like(self.flat["param"]) for key in ["grad", *self.STATE]})
-        self.flat["step"] = torch.zeros(len(params), N, dtype=torch.float64, device=params[0].device)  # exact counts
+        self.flat["step"] = torch.zeros(len(params), N, device=params[0].device)  # float32, as torch's Adam counts
         views = {key: [v.view_as(p) for v, p in zip(value.split([p.numel() for p in params]), params)]
                  for key, value in self.flat.items() if key != "step"}
+        views["step"] = list(self.flat["step"])
         self.grads, self.views = views["grad"], []  # self.views: each parameter's state, load_state_dict's target
         for j, p in enumerate(params):
             p.data, p.grad = views["param"][j], views["grad"][j]
-            self.views.append({"step": self.flat["step"][j], **{key: views[key][j] for key in self.STATE}})
+            self.views.append({key: views[key][j] for key in ["step", *self.STATE]})
             self.state[p] = dict(self.views[j])
+        # Block j * N + k: member k of parameter j, a view of the flat tensors (the fused kernel takes tensor lists).
+        self.blocks = {key: [b for v in value for b in v.unbind(0)] for key, value in views.items()}
 
     def zero_grad(self, set_to_none=True):
         """All gradients to 0 in one op; they stay attached, as views of the flat gradient, whatever set_to_none."""
@@ -275,16 +279,11 @@ class EnsembleAdam(torch.optim.Optimizer):
 
     @torch.no_grad()
     def step(self):
-        (group,), f = self.param_groups, self.flat
+        (group,), b = self.param_groups, self.blocks
         (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-        f["step"] += 1
-        f["bias_correction1"].mul_(beta1).add_(1 - beta1)  # 1 - beta^t from 1 - beta^(t-1); 0 at t = 0
-        f["bias_correction2"].mul_(beta2).add_(1 - beta2)
-        f["exp_avg"].lerp_(f["grad"], 1 - beta1)
-        f["exp_avg_sq"].mul_(beta2).addcmul_(f["grad"], f["grad"], value=1 - beta2)
-        # p -= lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps), as torch.optim.Adam
-        denom = f["exp_avg_sq"].sqrt().div_(f["bias_correction2"].sqrt()).add_(eps).mul_(f["bias_correction1"])
-        f["param"].addcdiv_(f["exp_avg"], denom, value=-lr)
+        self.flat["step"] += 1
+        torch._fused_adam_(b["param"], b["grad"], b["exp_avg"], b["exp_avg_sq"], [], b["step"], amsgrad=False,
+                           lr=lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps, maximize=False)
 
     step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
 
@@ -297,16 +296,13 @@ class EnsembleAdam(torch.optim.Optimizer):
 
     @torch.no_grad()
     def load_state_dict(self, state_dict):
-        """torch's, then the loaded state copied into the flat tensors (torch's load makes new ones); a state saved
-        without bias corrections (before 2026-12-16) gets them from its step counts."""
+        """torch's, then the loaded state copied into the flat tensors (torch's load makes new ones). The bias
+        corrections that states saved on 2026-12-16 also hold are left out: the kernel takes them from the counts."""
         super().load_state_dict(state_dict)
         for p, views in zip(self.param_groups[0]["params"], self.views):
             loaded, self.state[p] = self.state[p], dict(views)
-            for key, value in loaded.items():
-                views[key].copy_(value)
-            for j, beta in enumerate(self.param_groups[0].get("betas", ()), start=1):
-                if f"bias_correction{j}" not in loaded:  # 1 - beta^step
-                    views[f"bias_correction{j}"].copy_((1 - beta ** views["step"]).view((-1,) + (1,) * (p.dim() - 1)))
+            for key, value in views.items():
+                value.copy_(loaded[key])
 
 
 def make_optimizers(ens, lr, lambda_lr):

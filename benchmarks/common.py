@@ -3,6 +3,7 @@ that one more member can cost on this machine (its matrix products' FLOPs at the
 multiplies matrices); and the line that says on which machine and day a table was measured."""
 import csv
 import datetime
+import importlib.util
 import os
 import platform
 import statistics
@@ -25,6 +26,25 @@ def script_sps(module, argv, learning_starts):
         raise RuntimeError(f"no episode ended after learning started in {run_dir}: run longer")
     return sum(int(r["episodic_length"]) for r in rows) / sum(int(r["episodic_length"]) / float(r["SPS"])
                                                                for r in rows)
+
+
+def script_from(folder, name):
+    """The script `name` (e.g. "rde_dqn") of another checkout `folder` (a worktree of an earlier commit: git
+    worktree add DIR COMMIT) as a module of its own, so that both versions run side by side in one process."""
+    path = os.path.join(folder, f"{name}.py")
+    if not os.path.isfile(path):
+        raise SystemExit(f"--before: no {name}.py in {folder}")
+    spec = importlib.util.spec_from_file_location(f"before_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def print_ratios(sps, a, b):
+    """One line of a / b per round of rounds_table's {name: [sps]} and the ratio of their medians."""
+    ratios = " ".join(f"{x / y:.2f}" for x, y in zip(sps[a], sps[b]))
+    print(f"# {a}/{b} by round: {ratios}; of the medians: "
+          f"{statistics.median(sps[a]) / statistics.median(sps[b]):.2f}", flush=True)
 
 
 def machine_line(device):
@@ -107,7 +127,7 @@ def print_cost_rows(name, sps, member_flops=None, rate=None):
     def cell(x):
         return f"{x:>6.2f}" if x is not None else f"{'-':>6}"
     for i, (a, b, floor) in enumerate(zip(sps[1], sps[2], floors), start=1):
-        print(f"{name:<44} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)}", flush=True)
+        print(f"{name:<52} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)}", flush=True)
     median_floor = statistics.median(floors) if member_flops else None
-    print(f"{name:<44} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
+    print(f"{name:<52} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
           f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f} {cell(median_floor)}", flush=True)

@@ -8,6 +8,9 @@ costs here.
 
     python benchmarks/throughput.py                  # about 10 minutes on 2 CPU cores
     python benchmarks/throughput.py --rounds 1
+
+With --before DIR (a checkout of an earlier commit: `git worktree add DIR COMMIT`) that checkout's scripts run in the
+same rounds beside these, in every table, so that a change's effect reads off one run of one machine.
 """
 import argparse
 import os
@@ -23,7 +26,7 @@ sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_rows, rounds_table, script_sps)
+                    print_cost_rows, print_ratios, rounds_table, script_from, script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -38,49 +41,62 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=1000, help="steps after learning starts, per measurement")
     p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
+    p.add_argument("--before", metavar="DIR", help="a checkout of an earlier commit: its scripts run beside")
     args = p.parse_args(argv)
+    before = {m: script_from(args.before, m.__name__) for m in (rde_sac, rde_wcsac)} if args.before else {}
     device = torch.device("cpu")
     print(f"# rde_sac.py / rde_wcsac.py throughput: {machine_line(device)}", flush=True)
 
     def pendulum(name):
         if name == "plain":
             return plain_sac(steps=args.steps)
-        return script_sps(rde_sac, PENDULUM + ["--total-timesteps", str(1000 + args.steps)], 1000)
-    sps = rounds_table(pendulum, ["plain", "rde_sac"], args.rounds)
+        return script_sps(before[rde_sac] if name == "before" else rde_sac,
+                          PENDULUM + ["--total-timesteps", str(1000 + args.steps)], 1000)
+    sps = rounds_table(pendulum, ["plain", "rde_sac"] + (["before"] if before else []), args.rounds)
     print(f"\n## N = 1 against a plain-torch SAC loop: Pendulum-v1, 2 x 256, batch 256, RR 1, {args.steps} steps")
     print_against_plain(sps, "rde_sac")
+    if before:
+        print(f"\n## the same for {args.before}'s rde_sac.py (before), in the same rounds")
+        print_against_plain(sps, "before")
+        print_ratios(sps, "rde_sac", "before")
     print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
     rate = matmul_rate(256, 256)
     print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
-    print(f"{'script and task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
+    print(f"{'script and task':<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
     for name, (module, flags) in COST.items():
         flags = flags + ["--reset-interval", "0", "--learning-starts", "1000", "--eval-interval", "10000000"]
         member_flops = member_flops_per_step(module, flags)
 
-        def run(n, module=module, flags=flags):
-            return script_sps(module, flags + ["--num-members", str(n), "--total-timesteps", str(1000 + args.steps)],
+        def run(key, module=module, flags=flags):  # key: 1, 2, "before 1", "before 2"
+            script, n = (before[module], int(key[-1])) if isinstance(key, str) else (module, key)
+            return script_sps(script, flags + ["--num-members", str(n), "--total-timesteps", str(1000 + args.steps)],
                               1000)
-        print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP)", rounds_table(run, [1, 2], args.rounds),
-                        member_flops, rate)
+        sps = rounds_table(run, [1, 2] + (["before 1", "before 2"] if before else []), args.rounds)
+        print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP)", sps, member_flops, rate)
+        if before:
+            print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP) before", {1: sps["before 1"],
+                                                                                2: sps["before 2"]}, member_flops, rate)
     print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step\n"
           "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
           "# second member that cost its matrix products at that rate and nothing else")
-    seconds = paper_scale_step()
+    seconds = paper_scale_step(rde_sac)
     print(f"\n## Table 4's RDE+SAC (N = 2, 2 x 1024 units, batch 1024, humanoid-run: obs 67, action 21)\n"
           f"{seconds:.2f} s per gradient step: RR 4's 4e6 gradient steps take {4e6 * seconds / 86400:.0f} days")
+    if before:
+        print(f"before: {paper_scale_step(before[rde_sac]):.2f} s per gradient step")
 
 
-def paper_scale_step(steps=5):
-    """Seconds per sac_update at Table 4's sizes, the median of `steps` after two warm-up steps."""
-    ens = rde_sac.Ensemble(2, 67, 21, 1024, -np.ones(21), np.ones(21), 1.0)
-    optimizers, rb = rde_sac.make_optimizers(ens, 1e-4), rde_sac.ReplayBuffer(5000, 67, 21, "cpu")
+def paper_scale_step(script, steps=5):
+    """Seconds per sac_update of `script` (rde_sac) at Table 4's sizes, the median of `steps` after two warm-ups."""
+    ens = script.Ensemble(2, 67, 21, 1024, -np.ones(21), np.ones(21), 1.0)
+    optimizers, rb = script.make_optimizers(ens, 1e-4), script.ReplayBuffer(5000, 67, 21, "cpu")
     rng = np.random.default_rng(0)
     for _ in range(5000):
         rb.add(rng.standard_normal(67), rng.uniform(-1, 1, 21), 0.0, rng.standard_normal(67), False)
     times = []
     for i in range(steps + 2):
         start = time.perf_counter()
-        rde_sac.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
+        script.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
         times.append(time.perf_counter() - start)
     return statistics.median(times[2:])
 

@@ -13,6 +13,9 @@ and the plain loop doing CleanRL's work (its 120-84 MLP, MSE loss, no gradient c
 overhead over the same work reads off beside the raw steps per second. CleanRL's rate is computed from its printed
 SPS lines (steps since its start over time since its start) as the steps between the first and the last line
 after learning starts over the time between them.
+
+With --before DIR (a checkout of an earlier commit: `git worktree add DIR COMMIT`) that checkout's rde_dqn.py runs in
+the same rounds beside this one, in every table, so that a change's effect reads off one run of one machine.
 """
 import argparse
 import os
@@ -30,7 +33,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_rows, rounds_table, script_sps)
+                    print_cost_rows, print_ratios, rounds_table, script_from, script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -86,7 +89,9 @@ def main(argv=None):
                    help="also fill a 1e5-transition Atari buffer and report its resident memory")
     p.add_argument("--cleanrl", metavar="DIR", help="a CleanRL checkout: add its dqn.py to the CartPole table")
     p.add_argument("--cleanrl-python", default=sys.executable, help="the Python that runs CleanRL's dqn.py")
+    p.add_argument("--before", metavar="DIR", help="a checkout of an earlier commit: its rde_dqn.py runs beside")
     args = p.parse_args(argv)
+    before = script_from(args.before, "rde_dqn") if args.before else None
     device = torch.device("cpu")
     print(f"# rde_dqn.py throughput: {machine_line(device)}", flush=True)
 
@@ -97,25 +102,33 @@ def main(argv=None):
             return plain_dqn(steps=args.steps, hidden_sizes=(120, 84), huber=False, max_grad_norm=None)
         if name == "CleanRL":
             return cleanrl_sps(args.cleanrl, args.cleanrl_python, args.steps)
-        return script_sps(R, CARTPOLE + ["--total-timesteps", str(1000 + args.steps)], 1000)
-    names = ["plain", "rde_dqn"] + (["plain (CleanRL's work)", "CleanRL"] if args.cleanrl else [])
+        return script_sps(before if name == "before" else R, CARTPOLE + ["--total-timesteps", str(1000 + args.steps)],
+                          1000)
+    names = (["plain", "rde_dqn"] + (["before"] if before else [])
+             + (["plain (CleanRL's work)", "CleanRL"] if args.cleanrl else []))
     sps = rounds_table(cartpole, names, args.rounds)
     print(f"\n## N = 1 against a plain-torch DQN loop: CartPole-v1, 4 x 64 MLP, batch 128, RR 1, {args.steps} steps")
     print_against_plain(sps, "rde_dqn")
+    if before:
+        print(f"\n## the same for {args.before}'s rde_dqn.py (before), in the same rounds")
+        print_against_plain(sps, "before")
+        print_ratios(sps, "rde_dqn", "before")
     if args.cleanrl:
         print(f"\n## against CleanRL's dqn.py (its 120-84 MLP, MSE loss, no clipping; same task, batch, schedule)")
         print(f"{'round':>6} {'rde_dqn':>8} {'CleanRL':>8} {'rde_dqn/CleanRL':>16} {'plain':>7} "
               f"{'plain(CleanRL work)':>20} {'rde_dqn/plain':>14} {'CleanRL/plain(its work)':>24}")
-        rounds = [dict(zip(names, r)) for r in zip(*(sps[n] for n in names))]
+        rounds, its_work = [dict(zip(names, r)) for r in zip(*(sps[n] for n in names))], "plain (CleanRL's work)"
         for i, r in [*enumerate(rounds, start=1), ("median", {n: statistics.median(sps[n]) for n in names})]:
             print(f"{i:>6} {r['rde_dqn']:>8.1f} {r['CleanRL']:>8.1f} {r['rde_dqn'] / r['CleanRL']:>16.2f} "
-                  f"{r['plain']:>7.1f} {r[names[2]]:>20.1f} {r['rde_dqn'] / r['plain']:>14.2f} "
-                  f"{r['CleanRL'] / r[names[2]]:>24.2f}", flush=True)
+                  f"{r['plain']:>7.1f} {r[its_work]:>20.1f} {r['rde_dqn'] / r['plain']:>14.2f} "
+                  f"{r['CleanRL'] / r[its_work]:>24.2f}", flush=True)
         print("# the median row: each column's median over rounds, its ratios of those medians")
+        if before:
+            print_ratios(sps, "before", "CleanRL")
     print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
     rate = matmul_rate(256, 256)
     print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
-    print(f"{'task':<44} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
+    print(f"{'task':<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
     for task, flags in COST.items():
         learning_starts = int(flags[flags.index("--learning-starts") + 1])
         total = learning_starts + (args.cost_steps if "MiniGrid" in task else args.cost_steps // 2)
@@ -124,9 +137,14 @@ def main(argv=None):
             member_flops = member_flops_per_step(R, flags)
             task = task.replace("batch 256", f"{member_flops / 1e9:.2f} GFLOP")
 
-        def run(n, flags=flags, total=total, learning_starts=learning_starts):
-            return script_sps(R, flags + ["--num-members", str(n), "--total-timesteps", str(total)], learning_starts)
-        print_cost_rows(task, rounds_table(run, [1, 2], args.rounds), member_flops, rate)
+        def run(key, flags=flags, total=total, learning_starts=learning_starts):  # key: 1, 2, "before 1", "before 2"
+            module, n = (before, int(key[-1])) if isinstance(key, str) else (R, key)
+            return script_sps(module, flags + ["--num-members", str(n), "--total-timesteps", str(total)],
+                              learning_starts)
+        sps = rounds_table(run, [1, 2] + (["before 1", "before 2"] if before else []), args.rounds)
+        print_cost_rows(task, sps, member_flops, rate)
+        if before:
+            print_cost_rows(f"{task} before", {1: sps["before 1"], 2: sps["before 2"]}, member_flops, rate)
     print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step "
           "(batch 256,\n# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, "
           "the N2/N1 of a\n# second member that cost its matrix products at that rate and nothing else")

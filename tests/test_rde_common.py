@@ -189,9 +189,9 @@ def test_ensemble_adam_state_follows_its_parameters_device_after_a_load(R):
     loaded = R.EnsembleAdam([moved], lr=1e-3)
     loaded.load_state_dict(saved)
     state = loaded.state[moved]
-    assert set(state) == {"step", "exp_avg", "exp_avg_sq", "bias_correction1", "bias_correction2"}
+    assert set(state) == {"step", "exp_avg", "exp_avg_sq"}
     assert all(value.device == moved.device for value in state.values()), {k: v.device for k, v in state.items()}
-    assert state["step"].dtype == torch.float64  # exact counts survive the move
+    assert state["step"].dtype == torch.float32  # torch.optim.Adam's counts: exact up to 2^24 steps
 
 
 def test_ensemble_adam_holds_its_parameters_and_gradients_in_one_flat_tensor_each(R):
@@ -212,9 +212,9 @@ def test_ensemble_adam_holds_its_parameters_and_gradients_in_one_flat_tensor_eac
     assert torch.equal(torch.cat([w.detach().flatten(), b.detach().flatten()]), opt.flat["param"])
 
 
-def test_ensemble_adam_resumes_a_state_saved_without_bias_corrections_as_torch_adam_would(R):
-    """Checkpoints written before the bias corrections were kept hold torch's keys only (step counts, moments):
-    loaded, the corrections come from the counts, and the next steps are torch.optim.Adam's from that state."""
+def test_ensemble_adam_resumes_a_state_saved_with_bias_corrections_as_torch_adam_would(R):
+    """Checkpoints written on 2026-12-16 also hold the bias corrections 1 - beta^t per element: loaded, they are
+    left out (the fused kernel takes them from the step counts), and the next steps are torch.optim.Adam's."""
     torch.manual_seed(0)
     w = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
     ref = torch.optim.Adam([w.detach()[0].clone().requires_grad_(True)], lr=1e-2)
@@ -226,12 +226,13 @@ def test_ensemble_adam_resumes_a_state_saved_without_bias_corrections_as_torch_a
             o.step()
     saved = opt.state_dict()
     for state in saved["state"].values():
-        del state["bias_correction1"], state["bias_correction2"]
+        state["bias_correction1"], state["bias_correction2"] = torch.full((2, 5), 0.5), torch.full((2, 5), 0.5)
     w2 = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
     with torch.no_grad():
         w2.copy_(w)
     loaded = R.EnsembleAdam([w2], lr=1e-2)
     loaded.load_state_dict(saved)
+    assert set(loaded.state[w2]) == {"step", "exp_avg", "exp_avg_sq"}
     for _ in range(3):
         for o, x in [(loaded, w2), (ref, ref.param_groups[0]["params"][0])]:
             o.zero_grad()

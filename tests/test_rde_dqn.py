@@ -179,8 +179,9 @@ def test_ensemble_rmsprop_reset_member_is_a_fresh_rmsprop_for_that_member_only()
 def test_gradient_clipping_is_torchs_clip_grad_norm_per_member():
     torch.manual_seed(0)
     params = [torch.randn(3, 4, 5, requires_grad=True), torch.randn(3, 1, 5, requires_grad=True)]
+    optimizer = R.EnsembleAdam(params, lr=1e-3)  # the clipping works on its gradient blocks
     for p in params:
-        p.grad = torch.randn_like(p) * torch.tensor([0.01, 5.0, 50.0]).view(3, 1, 1)  # member 0 is under the cap
+        p.grad.copy_(torch.randn_like(p) * torch.tensor([0.01, 5.0, 50.0]).view(3, 1, 1))  # member 0 under the cap
     expected = []
     for k in range(3):
         ref = [p[k].detach().clone().requires_grad_(True) for p in params]
@@ -188,11 +189,12 @@ def test_gradient_clipping_is_torchs_clip_grad_norm_per_member():
             r.grad = p.grad[k].clone()
         torch.nn.utils.clip_grad_norm_(ref, 10.0)
         expected.append([r.grad for r in ref])
-    R.clip_grad_norm_per_member(params, 10.0)
+    R.clip_grad_norm_per_member(optimizer, 10.0)
     for k in range(3):
         for p, e in zip(params, expected[k]):
             assert torch.allclose(p.grad[k], e, rtol=1e-6)
     assert math.isclose(torch.cat([p.grad[2].flatten() for p in params]).norm().item(), 10.0, rel_tol=1e-5)
+    assert torch.equal(optimizer.flat["grad"], torch.cat([p.grad.flatten() for p in params]))  # clipped in place
 
 
 # ----------------------------------------------------------------------------- networks and losses

@@ -53,3 +53,21 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
     assert one == counter.get_total_flops() > 0
     assert flops_per_step(R, flags + ["--num-members", "2"], learning_starts=40, steps=5) == 2 * one
     assert member_flops_per_step(R, flags) == one  # (its default: 300 random steps, then 20 and 40 learning steps)
+
+
+def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp_path, capsys):
+    """--before DIR: benchmarks/common.py script_from loads DIR's script as a module of its own (not this
+    checkout's), whose main() writes its own run; a folder without the script is a one-line exit."""
+    import pytest
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from common import print_ratios, script_from, script_sps
+    (tmp_path / "rde_dqn.py").write_text(open(os.path.join(ROOT, "rde_dqn.py")).read())
+    before = script_from(str(tmp_path), "rde_dqn")
+    assert before.__file__ == str(tmp_path / "rde_dqn.py") and before is not load("rde_dqn")
+    sps = script_sps(before, ["--env", "CartPole-v1", "--hidden-size", "8", "--batch-size", "8",
+                              "--learning-starts", "20", "--total-timesteps", "120", "--eval-interval", "1000"], 20)
+    assert sps > 0
+    print_ratios({"a": [2.0, 3.0, 4.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
+    assert capsys.readouterr().out.strip().endswith("a/b by round: 2.00 3.00 2.00; of the medians: 3.00")
+    with pytest.raises(SystemExit, match=f"--before: no rde_sac.py in {tmp_path}"):
+        script_from(str(tmp_path), "rde_sac")
