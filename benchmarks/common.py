@@ -56,11 +56,12 @@ def machine_line(device):
 
 
 def rounds_table(measure, names, rounds):
-    """Measures each of `names` once per round, interleaved (a, b, a, b, ...), so that a machine that speeds up
-    or slows down during the run affects all alike. Returns {name: [sps of each round]}."""
+    """Measures each of `names` once per round, interleaved and in reverse order every other round (a, b, c,
+    c, b, a, ...), so that a machine that speeds up or slows down during the run affects all alike, and none is
+    always measured first. Returns {name: [sps of each round]}."""
     out = {name: [] for name in names}
-    for _ in range(rounds):
-        for name in names:
+    for i in range(rounds):
+        for name in names if i % 2 == 0 else names[::-1]:
             out[name].append(measure(name))
     return out
 
