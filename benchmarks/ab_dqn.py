@@ -1,0 +1,47 @@
+"""rde_dqn.py's own loop, this checkout's against an earlier one's, the order alternating round by round (a, b,
+b, a, ...): steps per second after learning starts on CartPole-v1 (N = 1, throughput_dqn.py's settings) and on
+MiniGrid-FourRooms-v0 (Table 8's MLP and RMSprop, N = 1 and 2). Shorter than throughput_dqn.py --before, for a
+change's effect on these loops alone.
+
+    git worktree add /tmp/before_wt COMMIT && python benchmarks/ab_dqn.py --before /tmp/before_wt --rounds 4
+"""
+import argparse
+import os
+import statistics
+import sys
+
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:0] = [os.path.dirname(HERE), HERE]
+import rde_dqn as R  # noqa: E402
+from common import machine_line, script_from, script_sps  # noqa: E402
+from throughput_dqn import CARTPOLE, COST  # noqa: E402
+
+MINIGRID = COST["MiniGrid-FourRooms-v0 (MLP 256, batch 256)"]
+TASKS = {"CartPole N=1": CARTPOLE + ["--total-timesteps", "4000"],
+         "MiniGrid N=2": MINIGRID + ["--num-members", "2", "--total-timesteps", "2200"],
+         "MiniGrid N=1": MINIGRID + ["--num-members", "1", "--total-timesteps", "2200"]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--before", metavar="DIR", required=True, help="a checkout of an earlier commit")
+    p.add_argument("--rounds", type=int, default=4)
+    args = p.parse_args(argv)
+    versions = {"after": R, "before": script_from(args.before, "rde_dqn")}
+    print(f"# rde_dqn.py, this checkout (after) against {args.before} (before): {machine_line(torch.device('cpu'))}")
+    sps = {(task, v): [] for task in TASKS for v in versions}
+    for i in range(args.rounds):
+        for task, flags in TASKS.items():
+            for v in list(versions) if i % 2 == 0 else list(versions)[::-1]:
+                sps[(task, v)].append(script_sps(versions[v], flags, 1000))  # all learn from step 1000
+    print(f"{'task':<14} {'before SPS':>10} {'after SPS':>10} {'after/before':>13}   by round")
+    for task in TASKS:
+        a, b = sps[(task, "after")], sps[(task, "before")]
+        print(f"{task:<14} {statistics.median(b):>10.1f} {statistics.median(a):>10.1f} "
+              f"{statistics.median(a) / statistics.median(b):>13.2f}   {' '.join(f'{x / y:.2f}' for x, y in zip(a, b))}")
+
+
+if __name__ == "__main__":
+    main()
