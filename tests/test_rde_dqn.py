@@ -197,6 +197,16 @@ def test_gradient_clipping_is_torchs_clip_grad_norm_per_member():
     assert torch.equal(optimizer.flat["grad"], torch.cat([p.grad.flatten() for p in params]))  # clipped in place
 
 
+def test_dqn_update_clips_each_members_gradient_before_its_step():
+    """dqn_update clips between backward and the step: with a cap far below the gradients' norms, every member's
+    step is taken with a gradient of exactly that norm (left in the optimizer's gradients after the step)."""
+    ens = tiny(2)
+    optimizer = R.make_optimizer(ens, "adam", 1e-3)
+    R.dqn_update(ens, optimizer, batch(), 0.99, 1e-4)
+    norms = torch.stack([g.flatten(1).norm(dim=1) for g in optimizer.grads]).norm(dim=0)
+    assert torch.allclose(norms, torch.full((2,), 1e-4), rtol=1e-3), norms
+
+
 # ----------------------------------------------------------------------------- networks and losses
 def test_the_batched_cnn_is_n_separate_nature_cnns():
     ens = tiny(3, cnn=True, hidden=16)
