@@ -465,7 +465,8 @@ class EnsembleRMSprop(EnsembleAdam):
 
 def make_optimizer(ens, name, lr):
     """One optimizer over the whole Q-network, one fused call (Adam) or three ops (RMSprop) per step; its state is
-    per parameter and member, so a reset of depth d clears exactly the last d layers' state of one member (reset_member)."""
+    per parameter and member, so a reset of depth d clears exactly the last d layers' state of one member
+    (reset_member)."""
     return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
 
 

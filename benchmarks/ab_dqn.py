@@ -1,7 +1,7 @@
-"""rde_dqn.py's own loop, this checkout's against an earlier one's, the order alternating round by round (a, b,
-b, a, ...): steps per second after learning starts on CartPole-v1 (N = 1, throughput_dqn.py's settings) and on
-MiniGrid-FourRooms-v0 (Table 8's MLP and RMSprop, N = 1 and 2). Shorter than throughput_dqn.py --before, for a
-change's effect on these loops alone.
+"""rde_dqn.py's own loop, this checkout's against an earlier one's, in benchmarks/common.py rounds_table's order
+(reversed every other round): steps per second after learning starts on CartPole-v1 (N = 1, throughput_dqn.py's
+settings) and on MiniGrid-FourRooms-v0 (Table 8's MLP and RMSprop, N = 1 and 2). Shorter than throughput_dqn.py
+--before, for a change's effect on these loops alone.
 
     git worktree add /tmp/before_wt COMMIT && python benchmarks/ab_dqn.py --before /tmp/before_wt --rounds 4
 """
@@ -15,7 +15,7 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
-from common import machine_line, script_from, script_sps  # noqa: E402
+from common import machine_line, rounds_table, script_from, script_sps  # noqa: E402
 from throughput_dqn import CARTPOLE, COST  # noqa: E402
 
 MINIGRID = COST["MiniGrid-FourRooms-v0 (MLP 256, batch 256)"]
@@ -31,16 +31,14 @@ def main(argv=None):
     args = p.parse_args(argv)
     versions = {"after": R, "before": script_from(args.before, "rde_dqn")}
     print(f"# rde_dqn.py, this checkout (after) against {args.before} (before): {machine_line(torch.device('cpu'))}")
-    sps = {(task, v): [] for task in TASKS for v in versions}
-    for i in range(args.rounds):
-        for task, flags in TASKS.items():
-            for v in list(versions) if i % 2 == 0 else list(versions)[::-1]:
-                sps[(task, v)].append(script_sps(versions[v], flags, 1000))  # all learn from step 1000
+    sps = rounds_table(lambda key: script_sps(versions[key[1]], TASKS[key[0]], 1000),  # all learn from step 1000
+                       [(task, v) for task in TASKS for v in versions], args.rounds)
     print(f"{'task':<14} {'before SPS':>10} {'after SPS':>10} {'after/before':>13}   by round")
     for task in TASKS:
         a, b = sps[(task, "after")], sps[(task, "before")]
+        by_round = " ".join(f"{x / y:.2f}" for x, y in zip(a, b))
         print(f"{task:<14} {statistics.median(b):>10.1f} {statistics.median(a):>10.1f} "
-              f"{statistics.median(a) / statistics.median(b):>13.2f}   {' '.join(f'{x / y:.2f}' for x, y in zip(a, b))}")
+              f"{statistics.median(a) / statistics.median(b):>13.2f}   {by_round}")
 
 
 if __name__ == "__main__":

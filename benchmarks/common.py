@@ -118,6 +118,16 @@ def matmul_rate(hidden, batch, tries=30):
     return best
 
 
+def print_cost_table(name, run, scripts, rounds, member_flops=None, rate=None):
+    """N = 2 against N = 1 for each of `scripts` ({label: module}; label "" for this checkout's, "before" for
+    --before's), all in the same rounds: run(module, n) gives steps per second; a print_cost_rows block each, its
+    label after the name."""
+    keys = [(label, n) for label in scripts for n in (1, 2)]
+    sps = rounds_table(lambda key: run(scripts[key[0]], key[1]), keys, rounds)
+    for label in scripts:
+        print_cost_rows(f"{name} {label}".rstrip(), {n: sps[(label, n)] for n in (1, 2)}, member_flops, rate)
+
+
 def print_cost_rows(name, sps, member_flops=None, rate=None):
     """The rows of one task in an N = 2 against N = 1 table, from rounds_table's {1: [sps], 2: [sps]}: steps per
     second of each round and their medians, the time ratio N2/N1, and (given one member's matrix-product FLOPs per

@@ -26,7 +26,7 @@ sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_rows, print_ratios, rounds_table, script_from, script_sps)
+                    print_cost_table, print_ratios, rounds_table, script_from, script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -67,15 +67,11 @@ def main(argv=None):
         flags = flags + ["--reset-interval", "0", "--learning-starts", "1000", "--eval-interval", "10000000"]
         member_flops = member_flops_per_step(module, flags)
 
-        def run(key, module=module, flags=flags):  # key: 1, 2, "before 1", "before 2"
-            script, n = (before[module], int(key[-1])) if isinstance(key, str) else (module, key)
+        def run(script, n, flags=flags):
             return script_sps(script, flags + ["--num-members", str(n), "--total-timesteps", str(1000 + args.steps)],
                               1000)
-        sps = rounds_table(run, [1, 2] + (["before 1", "before 2"] if before else []), args.rounds)
-        print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP)", sps, member_flops, rate)
-        if before:
-            print_cost_rows(f"{name} ({member_flops / 1e9:.2f} GFLOP) before", {1: sps["before 1"],
-                                                                                2: sps["before 2"]}, member_flops, rate)
+        scripts = {"": module, **({"before": before[module]} if before else {})}
+        print_cost_table(f"{name} ({member_flops / 1e9:.2f} GFLOP)", run, scripts, args.rounds, member_flops, rate)
     print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step\n"
           "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
           "# second member that cost its matrix products at that rate and nothing else")

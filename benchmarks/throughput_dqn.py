@@ -33,7 +33,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_rows, print_ratios, rounds_table, script_from, script_sps)
+                    print_cost_table, print_ratios, rounds_table, script_from, script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -137,14 +137,10 @@ def main(argv=None):
             member_flops = member_flops_per_step(R, flags)
             task = task.replace("batch 256", f"{member_flops / 1e9:.2f} GFLOP")
 
-        def run(key, flags=flags, total=total, learning_starts=learning_starts):  # key: 1, 2, "before 1", "before 2"
-            module, n = (before, int(key[-1])) if isinstance(key, str) else (R, key)
-            return script_sps(module, flags + ["--num-members", str(n), "--total-timesteps", str(total)],
+        def run(script, n, flags=flags, total=total, learning_starts=learning_starts):
+            return script_sps(script, flags + ["--num-members", str(n), "--total-timesteps", str(total)],
                               learning_starts)
-        sps = rounds_table(run, [1, 2] + (["before 1", "before 2"] if before else []), args.rounds)
-        print_cost_rows(task, sps, member_flops, rate)
-        if before:
-            print_cost_rows(f"{task} before", {1: sps["before 1"], 2: sps["before 2"]}, member_flops, rate)
+        print_cost_table(task, run, {"": R, **({"before": before} if before else {})}, args.rounds, member_flops, rate)
     print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step "
           "(batch 256,\n# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, "
           "the N2/N1 of a\n# second member that cost its matrix products at that rate and nothing else")
