@@ -118,6 +118,18 @@ def matmul_rate(hidden, batch, tries=30):
     return best
 
 
+def print_cost_header(first):
+    print(f"{first:<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6} {'member ms':>9}")
+
+
+def print_cost_legend(batch=""):
+    print(f"# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step{batch}\n"
+          "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
+          "# second member that cost its matrix products at that rate and nothing else. member ms: an N = 2 step's\n"
+          "# time less an N = 1 step's (what the second member adds), in ms; it moves less than N2/N1 when N = 1's\n"
+          "# fixed costs change")
+
+
 def print_cost_table(name, run, scripts, rounds, member_flops=None, rate=None):
     """N = 2 against N = 1 for each of `scripts` ({label: module}; label "" for this checkout's, "before" for
     --before's), all in the same rounds: run(module, n) gives steps per second; a print_cost_rows block each, its
@@ -134,11 +146,13 @@ def print_cost_rows(name, sps, member_flops=None, rate=None):
     step and the machine's fastest `rate`) its floor 1 + (member_flops / rate) / (an N = 1 step's time): the N2/N1
     of a second member that cost its matrix products at that rate and nothing else."""
     floors = [1 + member_flops / rate * a if member_flops else None for a in sps[1]]
+    extra = [1e3 / b - 1e3 / a for a, b in zip(sps[1], sps[2])]  # ms per env step the second member adds
 
     def cell(x):
         return f"{x:>6.2f}" if x is not None else f"{'-':>6}"
-    for i, (a, b, floor) in enumerate(zip(sps[1], sps[2], floors), start=1):
-        print(f"{name:<52} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)}", flush=True)
+    for i, (a, b, floor, ms) in enumerate(zip(sps[1], sps[2], floors, extra), start=1):
+        print(f"{name:<52} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)} {ms:>9.2f}", flush=True)
     median_floor = statistics.median(floors) if member_flops else None
     print(f"{name:<52} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
-          f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f} {cell(median_floor)}", flush=True)
+          f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f} {cell(median_floor)} "
+          f"{statistics.median(extra):>9.2f}", flush=True)

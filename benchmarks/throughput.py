@@ -26,7 +26,8 @@ sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_table, print_ratios, rounds_table, script_from, script_sps)
+                    print_cost_header, print_cost_legend, print_cost_table, print_ratios, rounds_table, script_from,
+                    script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -62,7 +63,7 @@ def main(argv=None):
     print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
     rate = matmul_rate(256, 256)
     print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
-    print(f"{'script and task':<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
+    print_cost_header("script and task")
     for name, (module, flags) in COST.items():
         flags = flags + ["--reset-interval", "0", "--learning-starts", "1000", "--eval-interval", "10000000"]
         member_flops = member_flops_per_step(module, flags)
@@ -72,9 +73,7 @@ def main(argv=None):
                               1000)
         scripts = {"": module, **({"before": before[module]} if before else {})}
         print_cost_table(f"{name} ({member_flops / 1e9:.2f} GFLOP)", run, scripts, args.rounds, member_flops, rate)
-    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step\n"
-          "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
-          "# second member that cost its matrix products at that rate and nothing else")
+    print_cost_legend()
     seconds = paper_scale_step(rde_sac)
     print(f"\n## Table 4's RDE+SAC (N = 2, 2 x 1024 units, batch 1024, humanoid-run: obs 67, action 21)\n"
           f"{seconds:.2f} s per gradient step: RR 4's 4e6 gradient steps take {4e6 * seconds / 86400:.0f} days")

@@ -33,7 +33,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
-                    print_cost_table, print_ratios, rounds_table, script_from, script_sps)
+                    print_cost_header, print_cost_legend, print_cost_table, print_ratios, rounds_table, script_from,
+                    script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 # CartPole-v1 with rde_dqn.py's classic-control defaults: 4 x 64 MLP, Adam 2.5e-4, batch 128, a hard target copy
@@ -128,7 +129,7 @@ def main(argv=None):
     print("\n## N = 2 against N = 1 (RR 1; target: MLP <= 1.3, CNN <= 1.8)")
     rate = matmul_rate(256, 256)
     print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
-    print(f"{'task':<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6}")
+    print_cost_header("task")
     for task, flags in COST.items():
         learning_starts = int(flags[flags.index("--learning-starts") + 1])
         total = learning_starts + (args.cost_steps if "MiniGrid" in task else args.cost_steps // 2)
@@ -141,9 +142,7 @@ def main(argv=None):
             return script_sps(script, flags + ["--num-members", str(n), "--total-timesteps", str(total)],
                               learning_starts)
         print_cost_table(task, run, {"": R, **({"before": before} if before else {})}, args.rounds, member_flops, rate)
-    print("# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step "
-          "(batch 256,\n# FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, "
-          "the N2/N1 of a\n# second member that cost its matrix products at that rate and nothing else")
+    print_cost_legend(" (batch 256)")
     if args.memory:
         grown, held, twice, add_us = buffer_memory(100_000, device)
         print(f"# Atari replay buffer, 1e5 transitions: resident memory grew {grown:.0f} MiB (tensors {held:.0f} MiB; "

@@ -71,3 +71,15 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
     assert capsys.readouterr().out.strip().endswith("a/b by round: 2.00 3.00 2.00; of the medians: 3.00")
     with pytest.raises(SystemExit, match=f"--before: no rde_sac.py in {tmp_path}"):
         script_from(str(tmp_path), "rde_sac")
+
+
+def test_the_benchmarks_cost_rows_give_n2_over_n1_its_floor_and_the_second_members_time(capsys):
+    """benchmarks/common.py print_cost_rows on hand numbers: N = 1 at 100 and 50 steps/s, N = 2 at 50 and 40: N2/N1
+    2.00 and 1.25, floor 1 + (1e9 FLOP / 1e11 FLOP/s) * N = 1's steps/s, member ms 1000/50 - 1000/100 = 10 and
+    1000/40 - 1000/50 = 5; the median row the medians of those."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from common import print_cost_rows
+    print_cost_rows("task", {1: [100.0, 50.0], 2: [50.0, 40.0]}, member_flops=1e9, rate=1e11)
+    rows = [line.split()[1:] for line in capsys.readouterr().out.splitlines()]
+    assert rows == [["1", "100.0", "50.0", "2.00", "2.00", "10.00"], ["2", "50.0", "40.0", "1.25", "1.50", "5.00"],
+                    ["median", "75.0", "45.0", "1.62", "1.75", "7.50"]]
