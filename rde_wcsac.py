@@ -15,6 +15,7 @@ PointButton1, CarGoal1) need Safety-Gymnasium, in its own Python 3.10 environmen
 import argparse
 import contextlib
 import csv
+import ctypes
 import difflib
 import fcntl
 import io
@@ -1016,6 +1017,7 @@ class RunLog:
                         unit="step", mininterval=1.0)
         self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
         self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
+        keep_freed_memory()
         self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
 
     def write(self, loop, name, row):
@@ -1087,6 +1089,20 @@ class RunLog:
             f.close()
         if self.tb:
             self.tb.close()
+
+
+def keep_freed_memory():
+    """glibc hands a freed block over 128 KiB back to the system, and the next update takes it again at a page fault
+    per 4 KiB: half a million faults in a 2,200-step MiniGrid run at N = 2, a tenth of its time (docs/speed.md).
+    Kept instead: blocks under 32 MiB come from the heap, whose free top goes back only past 256 MiB. Linux (glibc)
+    only; True where it was set."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        return libc.mallopt(-3, 32 << 20) == 1 and libc.mallopt(-1, 256 << 20) == 1  # M_MMAP_, M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # a libc without mallopt
+        return False
 
 
 class Threads:

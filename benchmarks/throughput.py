@@ -3,8 +3,8 @@ plain-torch SAC loop of the same networks, batch and schedule (benchmarks/plain_
 N = 2 over N = 1 at 256 units for both scripts, beside its floor on this machine (one member's matrix-product
 FLOPs at the fastest rate it multiplies matrices; benchmarks/common.py). Steps per second are the script's own
 (its progress.csv, evaluation left out), after learning starts; settings alternate round by round. Last, one
-gradient step of Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes): what paper scale
-costs here.
+gradient step of Table 4's RDE+SAC (N = 2, 1024 units, batch 1024, humanoid-run's sizes; the median over twice
+--rounds rounds): what paper scale costs here.
 
     python benchmarks/throughput.py                  # about 10 minutes on 2 CPU cores
     python benchmarks/throughput.py --rounds 1
@@ -74,26 +74,35 @@ def main(argv=None):
         scripts = {"": module, **({"before": before[module]} if before else {})}
         print_cost_table(f"{name} ({member_flops / 1e9:.2f} GFLOP)", run, scripts, args.rounds, member_flops, rate)
     print_cost_legend()
-    seconds = paper_scale_step(rde_sac)
+    steppers = {"rde_sac": paper_scale_stepper(rde_sac), **({"before": paper_scale_stepper(before[rde_sac])}
+                                                             if before else {})}
+    times = rounds_table(lambda name: steppers[name](), list(steppers), 2 * args.rounds)
+    seconds = statistics.median(times["rde_sac"])
     print(f"\n## Table 4's RDE+SAC (N = 2, 2 x 1024 units, batch 1024, humanoid-run: obs 67, action 21)\n"
           f"{seconds:.2f} s per gradient step: RR 4's 4e6 gradient steps take {4e6 * seconds / 86400:.0f} days")
     if before:
-        print(f"before: {paper_scale_step(before[rde_sac]):.2f} s per gradient step")
+        print(f"before: {statistics.median(times['before']):.2f} s per gradient step")
+        print_ratios(times, "rde_sac", "before")  # of times: under 1 is faster
 
 
-def paper_scale_step(script, steps=5):
-    """Seconds per sac_update of `script` (rde_sac) at Table 4's sizes, the median of `steps` after two warm-ups."""
+def paper_scale_stepper(script):
+    """A function timing sac_update of `script` (rde_sac) at Table 4's sizes: seconds per step, the median of
+    three steps (the first call warms up); the ensemble and its buffer are built once, here."""
     ens = script.Ensemble(2, 67, 21, 1024, -np.ones(21), np.ones(21), 1.0)
     optimizers, rb = script.make_optimizers(ens, 1e-4), script.ReplayBuffer(5000, 67, 21, "cpu")
     rng = np.random.default_rng(0)
     for _ in range(5000):
         rb.add(rng.standard_normal(67), rng.uniform(-1, 1, 21), 0.0, rng.standard_normal(67), False)
-    times = []
-    for i in range(steps + 2):
-        start = time.perf_counter()
-        script.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times[2:])
+
+    def seconds_per_step():
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            script.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+    seconds_per_step()  # warm-up
+    return seconds_per_step
 
 
 if __name__ == "__main__":

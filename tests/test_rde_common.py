@@ -245,7 +245,7 @@ def test_ensemble_adam_resumes_a_state_saved_with_bias_corrections_as_torch_adam
 @pytest.mark.parametrize("name", ["Parser", "usage_error", "integer", "ratio", "method_name", "did_you_mean",
                                   "EnsembleAdam", "selection_probs", "exact_ratio", "num_updates_due",
                                   "num_resets_due", "oldest_member", "resumed", "claim_run_dir", "read_checkpoint",
-                                  "RunLog"])
+                                  "RunLog", "keep_freed_memory"])
 def test_the_shared_pieces_are_the_same_in_every_script(name):
     """The single-file style repeats these in each script; a fix made in one copy must reach the others."""
     import inspect
@@ -290,3 +290,19 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
         assert R.Threads(0).fixed == 1 and set_to[-1] == 1
     finally:
         torch.set_num_threads(before)
+
+
+
+@pytest.mark.parametrize("script,env", [("rde_sac", "Pendulum-v1"), ("rde_dqn", "CartPole-v1"),
+                                        ("rde_wcsac", "PendulumSpeedLimit")])
+def test_a_run_keeps_freed_memory_instead_of_faulting_it_back(script, env, tmp_path, monkeypatch):
+    """keep_freed_memory sets glibc's mmap and trim thresholds (True where it did: on Linux), and a run sets them
+    once, at its start (RunLog calls it)."""
+    import sys
+    R = load(script)
+    assert R.keep_freed_memory() is sys.platform.startswith("linux")
+    calls = []
+    monkeypatch.setattr(R, "keep_freed_memory", lambda: calls.append(1))
+    R.main(["--env", env, "--total-timesteps", "3", "--learning-starts", "2", "--hidden-size", "8", "--batch-size",
+            "2", "--eval-interval", "1000", "--no-progress-bar", "--log-dir", str(tmp_path / "run")])
+    assert calls == [1]
