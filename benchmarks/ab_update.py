@@ -11,7 +11,6 @@ import inspect
 import os
 import statistics
 import sys
-import time
 
 import numpy as np
 import torch
@@ -20,7 +19,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
-from common import machine_line, rounds_table, script_from  # noqa: E402
+from common import machine_line, rounds_table, script_from, step_timer  # noqa: E402
 
 
 def stepper(script, N):
@@ -34,27 +33,13 @@ def stepper(script, N):
         damping = (10.0,) if "damping" in inspect.signature(script.wcsac_update).parameters else ()
         for _ in range(3000):
             rb.add(rng.standard_normal(17), rng.uniform(-1, 1, 6), 0.0, 0.0, rng.standard_normal(17), False)
-
-        def update():
-            script.wcsac_update(ens, optimizers, rb.sample(256), 0.99, 0.005, -6.0, 10.0, *damping)
-    else:
-        ens = script.Ensemble(N, 17, 6, 256, low, high, 0.1)
-        optimizers = script.make_optimizers(ens, 3e-4)
-        for _ in range(3000):
-            rb.add(rng.standard_normal(17), rng.uniform(-1, 1, 6), 0.0, rng.standard_normal(17), False)
-
-        def update():
-            script.sac_update(ens, optimizers, rb.sample(256), 0.99, 0.005, -6.0)
-
-    def seconds():
-        times = []
-        for _ in range(5):
-            start = time.perf_counter()
-            update()
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
-    seconds()  # warm-up
-    return seconds
+        return step_timer(lambda: script.wcsac_update(ens, optimizers, rb.sample(256), 0.99, 0.005, -6.0, 10.0,
+                                                      *damping), 5)
+    ens = script.Ensemble(N, 17, 6, 256, low, high, 0.1)
+    optimizers = script.make_optimizers(ens, 3e-4)
+    for _ in range(3000):
+        rb.add(rng.standard_normal(17), rng.uniform(-1, 1, 6), 0.0, rng.standard_normal(17), False)
+    return step_timer(lambda: script.sac_update(ens, optimizers, rb.sample(256), 0.99, 0.005, -6.0), 5)
 
 
 def main(argv=None):

@@ -66,6 +66,19 @@ def rounds_table(measure, names, rounds):
     return out
 
 
+def step_timer(step, calls):
+    """A function timing `step()`: the median seconds of `calls` calls; it is called once here, as a warm-up."""
+    def seconds():
+        times = []
+        for _ in range(calls):
+            start = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - start)
+        return statistics.median(times)
+    seconds()
+    return seconds
+
+
 def print_against_plain(sps, ours):
     """The table of `ours` against the plain-torch loop ("plain") from rounds_table's {name: [sps]}: steps per
     second of each round, their ratio, and the medians."""

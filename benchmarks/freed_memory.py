@@ -43,17 +43,16 @@ def main(argv=None):
         return child(args.child[0], args.child[1] == "on")
     sys.path[:0] = [HERE]
     import torch
-    from common import machine_line
+    from common import machine_line, rounds_table
     print(f"# keep_freed_memory on and off, N = 2, a fresh process each: {machine_line(torch.device('cpu'))}")
     print(f"{'task':<34} {'':>4} {'SPS':>7} {'minor faults':>13} {'system s':>9}   SPS by round")
     for task in TASKS:
-        out = {"off": [], "on": []}
-        for i in range(args.rounds):
-            for keep in ("off", "on") if i % 2 == 0 else ("on", "off"):
-                r = subprocess.run([sys.executable, __file__, "--child", task, keep], capture_output=True, text=True)
-                if r.returncode:
-                    raise SystemExit(f"{task} ({keep}) failed: {r.stderr.strip().splitlines()[-1]}")
-                out[keep].append([float(v) for v in r.stdout.split()[-3:]])
+        def run(keep, task=task):
+            r = subprocess.run([sys.executable, __file__, "--child", task, keep], capture_output=True, text=True)
+            if r.returncode:
+                raise SystemExit(f"{task} ({keep}) failed: {r.stderr.strip().splitlines()[-1]}")
+            return [float(v) for v in r.stdout.split()[-3:]]
+        out = rounds_table(run, ["off", "on"], args.rounds)
         for keep, rows in out.items():
             sps, faults, system = (statistics.median(col) for col in zip(*rows))
             print(f"{task:<34} {keep:>4} {sps:>7.1f} {faults:>13.0f} {system:>9.2f}   "

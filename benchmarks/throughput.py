@@ -16,7 +16,6 @@ import argparse
 import os
 import statistics
 import sys
-import time
 
 import numpy as np
 import torch
@@ -27,7 +26,7 @@ import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
 from common import (machine_line, matmul_rate, member_flops_per_step, print_against_plain,  # noqa: E402
                     print_cost_header, print_cost_legend, print_cost_table, print_ratios, rounds_table, script_from,
-                    script_sps)
+                    script_sps, step_timer)
 from plain_loops import plain_sac  # noqa: E402
 
 # Pendulum-v1 (200-step episodes), 2 x 256 units, batch 256, Adam 3e-4, RR 1, 1000 random steps first.
@@ -93,16 +92,7 @@ def paper_scale_stepper(script):
     rng = np.random.default_rng(0)
     for _ in range(5000):
         rb.add(rng.standard_normal(67), rng.uniform(-1, 1, 21), 0.0, rng.standard_normal(67), False)
-
-    def seconds_per_step():
-        times = []
-        for _ in range(3):
-            start = time.perf_counter()
-            script.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0)
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
-    seconds_per_step()  # warm-up
-    return seconds_per_step
+    return step_timer(lambda: script.sac_update(ens, optimizers, rb.sample(1024), 0.99, 0.005, -21.0), 3)
 
 
 if __name__ == "__main__":

@@ -292,7 +292,6 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
         torch.set_num_threads(before)
 
 
-
 @pytest.mark.parametrize("script,env", [("rde_sac", "Pendulum-v1"), ("rde_dqn", "CartPole-v1"),
                                         ("rde_wcsac", "PendulumSpeedLimit")])
 def test_a_run_keeps_freed_memory_instead_of_faulting_it_back(script, env, tmp_path, monkeypatch):
