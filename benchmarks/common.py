@@ -7,6 +7,8 @@ import importlib.util
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -15,11 +17,21 @@ from torch.utils.flop_counter import FlopCounterMode
 
 
 def script_sps(module, argv, learning_starts):
-    """Runs `module.main(argv)` (the script's whole training loop: acting, storing, updating, logging) into a
-    fresh folder and returns its environment steps per second over the episodes wholly after learning starts,
-    from the SPS column of its progress.csv (which leaves evaluation time out)."""
+    """Runs the script `module` (its file, so another checkout's too) with `argv` in a fresh process, as a user runs
+    it: its whole training loop (acting, storing, updating, logging) into a fresh folder, with nothing carried over
+    from the runs before (threads, glibc's thresholds, heap). Returns progress_sps of its run."""
     run_dir = os.path.join(tempfile.mkdtemp(prefix="throughput_"), "run")
-    module.main([*argv, "--no-progress-bar", "--log-dir", run_dir, "--eval-episodes", "1"])
+    done = subprocess.run([sys.executable, module.__file__, *argv, "--no-progress-bar", "--log-dir", run_dir,
+                           "--eval-episodes", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise RuntimeError(f"{module.__file__} {' '.join(argv)} exited {done.returncode}: {last}")
+    return progress_sps(run_dir, learning_starts)
+
+
+def progress_sps(run_dir, learning_starts):
+    """A run's environment steps per second over the episodes wholly after learning starts, from the SPS column of
+    its progress.csv (which leaves evaluation time out)."""
     with open(os.path.join(run_dir, "progress.csv"), newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["global_step"]) - int(r["episodic_length"]) >= learning_starts]
     if not rows:
@@ -30,7 +42,7 @@ def script_sps(module, argv, learning_starts):
 
 def script_from(folder, name):
     """The script `name` (e.g. "rde_dqn") of another checkout `folder` (a worktree of an earlier commit: git
-    worktree add DIR COMMIT) as a module of its own, so that both versions run side by side in one process."""
+    worktree add DIR COMMIT) as a module of its own: script_sps runs its file, ab_update.py its update."""
     path = os.path.join(folder, f"{name}.py")
     if not os.path.isfile(path):
         raise SystemExit(f"--before: no {name}.py in {folder}")

@@ -24,12 +24,15 @@ def child(task, keep):
     """In this (fresh) process: one run of `task`, keep_freed_memory on or off; prints sps, faults, system s."""
     sys.path[:0] = [os.path.dirname(HERE), HERE]
     import importlib
-    from common import script_sps
+    import tempfile
+    from common import progress_sps
     name, flags = TASKS[task]
     module = importlib.import_module(name)
     if not keep:
         module.keep_freed_memory = lambda: False
-    sps = script_sps(module, flags + COMMON, 1000)
+    run_dir = os.path.join(tempfile.mkdtemp(prefix="freed_memory_"), "run")
+    module.main([*flags, *COMMON, "--no-progress-bar", "--log-dir", run_dir, "--eval-episodes", "1"])
+    sps = progress_sps(run_dir, 1000)
     usage = resource.getrusage(resource.RUSAGE_SELF)
     print(sps, usage.ru_minflt, usage.ru_stime)
 
