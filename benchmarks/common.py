@@ -42,7 +42,8 @@ def progress_sps(run_dir, learning_starts):
 
 def script_from(folder, name):
     """The script `name` (e.g. "rde_dqn") of another checkout `folder` (a worktree of an earlier commit: git
-    worktree add DIR COMMIT) as a module of its own: script_sps runs its file, ab_update.py its update."""
+    worktree add DIR COMMIT) as a module of its own: script_sps runs its file, ab_update.py and step_parts.py its
+    functions."""
     path = os.path.join(folder, f"{name}.py")
     if not os.path.isfile(path):
         raise SystemExit(f"--before: no {name}.py in {folder}")
