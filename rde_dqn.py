@@ -188,10 +188,10 @@ class QNetwork(nn.Module):
         if self.cnn:
             x = obs.float() / 255.0
             for conv in hidden[:3]:
-                x = F.relu(conv(x))  # [B, N * channels, H, W]
+                x = conv(x).relu_()  # [B, N * channels, H, W]; in place: conv keeps its input only
             x, hidden = x.view(x.shape[0], hidden[0].weight.shape[0], -1).transpose(0, 1), hidden[3:]  # [N, B, 3136]
         for layer in hidden:
-            x = F.relu(layer(x))
+            x = layer(x).relu_()
         return output(x)
 
 

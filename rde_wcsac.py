@@ -126,9 +126,10 @@ class EnsembleLinear(nn.Module):
         self.bias[k].uniform_(-bound, bound)
 
     def forward(self, x, member=None):
-        if member is None:
-            return x @ self.weight + self.bias
-        return x @ self.weight[member] + self.bias[member]
+        w, b = (self.weight, self.bias) if member is None else (self.weight[member], self.bias[member])
+        if w.shape[-1] == 1:  # a critic's output: elementwise is several times faster on a CPU than a 1-column bmm
+            return (x * w.transpose(-1, -2)).sum(-1, keepdim=True) + b
+        return x @ w + b
 
 
 def mlp(ens_shape, sizes):
@@ -138,7 +139,7 @@ def mlp(ens_shape, sizes):
 def forward_mlp(layers, x, member=None):
     *hidden, output = layers  # a list (slicing a ModuleList builds a new one, each call)
     for layer in hidden:
-        x = F.relu(layer(x, member))
+        x = layer(x, member).relu_()  # in place: the layer's output is not kept for its backward
     return output(x, member)
 
 
