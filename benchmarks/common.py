@@ -21,12 +21,18 @@ def script_sps(module, argv, learning_starts):
     it: its whole training loop (acting, storing, updating, logging) into a fresh folder, with nothing carried over
     from the runs before (threads, glibc's thresholds, heap). Returns progress_sps of its run."""
     run_dir = os.path.join(tempfile.mkdtemp(prefix="throughput_"), "run")
-    done = subprocess.run([sys.executable, module.__file__, *argv, "--no-progress-bar", "--log-dir", run_dir,
-                           "--eval-episodes", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    run_python(module.__file__, *argv, "--no-progress-bar", "--log-dir", run_dir, "--eval-episodes", "1")
+    return progress_sps(run_dir, learning_starts)
+
+
+def run_python(*argv):
+    """Runs `python *argv` in a fresh process and returns what it printed. A failed run ends the benchmark with one
+    line: the command, its exit status and the last line it wrote to stderr (a script's own error line)."""
+    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True)
     if done.returncode:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
-        raise RuntimeError(f"{module.__file__} {' '.join(argv)} exited {done.returncode}: {last}")
-    return progress_sps(run_dir, learning_starts)
+        raise SystemExit(f"{' '.join(argv)} exited {done.returncode}: {last}")
+    return done.stdout
 
 
 def progress_sps(run_dir, learning_starts):

@@ -8,7 +8,6 @@ import argparse
 import os
 import resource
 import statistics
-import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -46,15 +45,12 @@ def main(argv=None):
         return child(args.child[0], args.child[1] == "on")
     sys.path[:0] = [HERE]
     import torch
-    from common import machine_line, rounds_table
+    from common import machine_line, rounds_table, run_python
     print(f"# keep_freed_memory on and off, N = 2, a fresh process each: {machine_line(torch.device('cpu'))}")
     print(f"{'task':<34} {'':>4} {'SPS':>7} {'minor faults':>13} {'system s':>9}   SPS by round")
     for task in TASKS:
         def run(keep, task=task):
-            r = subprocess.run([sys.executable, __file__, "--child", task, keep], capture_output=True, text=True)
-            if r.returncode:
-                raise SystemExit(f"{task} ({keep}) failed: {r.stderr.strip().splitlines()[-1]}")
-            return [float(v) for v in r.stdout.split()[-3:]]
+            return [float(v) for v in run_python(__file__, "--child", task, keep).split()[-3:]]
         out = rounds_table(run, ["off", "on"], args.rounds)
         for keep, rows in out.items():
             sps, faults, system = (statistics.median(col) for col in zip(*rows))

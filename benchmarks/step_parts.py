@@ -11,7 +11,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -61,7 +60,7 @@ def main(argv=None):
         return child(args.child[0], args.child[1], int(args.child[2]))
     sys.path[:0] = [HERE]
     import torch
-    from common import machine_line, rounds_table
+    from common import machine_line, rounds_table, run_python
     folders = {"this": ROOT, **({args.before: args.before} if args.before else {})}
     print(f"# the parts of a whole run's step, ms per call (medians over rounds): {machine_line(torch.device('cpu'))}")
     print(f"{'script':<10} {'checkout':<22} {'N':>2} {'SPS':>6} " + " ".join(f"{part:>7}" for part in PARTS)
@@ -69,11 +68,7 @@ def main(argv=None):
     for script in args.scripts:
         def run(key, script=script):
             folder, members = key
-            r = subprocess.run([sys.executable, __file__, "--child", folders[folder], script, str(members)],
-                               capture_output=True, text=True)
-            if r.returncode:
-                raise SystemExit(f"{script} in {folder} failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
-            return json.loads(r.stdout.strip().splitlines()[-1])
+            return json.loads(run_python(__file__, "--child", folders[folder], script, str(members)).splitlines()[-1])
         out = rounds_table(run, [(folder, n) for folder in folders for n in (1, 2)], args.rounds)
         for (folder, n), rows in out.items():
             medians = {key: statistics.median(row[key] for row in rows) for key in ["sps", *PARTS]}

@@ -58,10 +58,11 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
 def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp_path, capsys):
     """--before DIR: benchmarks/common.py script_from loads DIR's script as a module of its own (not this
     checkout's), and script_sps runs that file in a fresh process (which writes its pid and its run); a run that
-    fails and a folder without the script are one-line exits."""
+    fails (common.run_python's, which freed_memory.py and step_parts.py run their children with) and a folder
+    without the script are one-line exits."""
     import pytest
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    from common import print_ratios, script_from, script_sps
+    from common import print_ratios, run_python, script_from, script_sps
     marker = tmp_path / "pid"
     (tmp_path / "rde_dqn.py").write_text(open(os.path.join(ROOT, "rde_dqn.py")).read()
                                          + f"open({str(marker)!r}, 'w').write(str(os.getpid()))\n")
@@ -72,8 +73,9 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
              "--total-timesteps", "120", "--eval-interval", "1000"]
     sps = script_sps(before, flags, 20)
     assert sps > 0 and int(marker.read_text()) != os.getpid()
-    with pytest.raises(RuntimeError, match="exited 2: .*--batch-size must be"):
+    with pytest.raises(SystemExit, match="exited 2: .*--batch-size must be"):
         script_sps(before, flags + ["--batch-size", "0"], 20)
+    assert int(run_python("-c", "import os; print(os.getpid())")) != os.getpid()  # what the child printed
     print_ratios({"a": [2.0, 3.0, 4.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
     assert capsys.readouterr().out.strip().endswith("a/b by round: 2.00 3.00 2.00; of the medians: 3.00")
     with pytest.raises(SystemExit, match=f"--before: no rde_sac.py in {tmp_path}"):
