@@ -110,7 +110,7 @@ def arguments():
 
 
 # ---------------------------------------------------------------------------------------------
-# Networks, batched over the ensemble: weights [N, (2,) in, out], one matmul per layer for all
+# Networks, batched over the ensemble: weights [N, (2,) in, out], one product per layer for all
 # members. Every member's parameters are drawn by `init_member`, so a reset re-draws one slice.
 class EnsembleLinear(nn.Module):
     """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dims."""
