@@ -25,10 +25,11 @@ def script_sps(module, argv, learning_starts):
     return progress_sps(run_dir, learning_starts)
 
 
-def run_python(*argv):
-    """Runs `python *argv` in a fresh process and returns what it printed. A failed run ends the benchmark with one
-    line: the command, its exit status and the last line it wrote to stderr (a script's own error line)."""
-    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True)
+def run_python(*argv, env=None):
+    """Runs `python *argv` in a fresh process (with `env`, else this one's environment) and returns what it printed.
+    A failed run ends the benchmark with one line: the command, its exit status and the last line it wrote to stderr
+    (a script's own error line)."""
+    done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=env)
     if done.returncode:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
         raise SystemExit(f"{' '.join(argv)} exited {done.returncode}: {last}")

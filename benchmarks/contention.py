@@ -17,7 +17,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import torch  # noqa: E402
-from common import machine_line  # noqa: E402
+from common import machine_line, run_python  # noqa: E402
 
 # The run of issue 21 (Pendulum-v1, 2 x 256 units, batch 256, 1000 random steps then 1500 learning steps).
 RUN = ["--env", "Pendulum-v1", "--total-timesteps", "2500", "--learning-starts", "1000", "--hidden-size", "256",
@@ -33,9 +33,8 @@ def wall_seconds(flags, env_extra):
     env.update(env_extra)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.time()
-        subprocess.run([sys.executable, os.path.join(os.path.dirname(HERE), "rde_sac.py"), *RUN, *flags, "--log-dir",
-                        os.path.join(tmp, "run")], env=env, check=True, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.DEVNULL)
+        script = os.path.join(os.path.dirname(HERE), "rde_sac.py")
+        run_python(script, *RUN, *flags, "--log-dir", os.path.join(tmp, "run"), env=env)
         return time.time() - start
 
 

@@ -58,8 +58,8 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
 def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp_path, capsys):
     """--before DIR: benchmarks/common.py script_from loads DIR's script as a module of its own (not this
     checkout's), and script_sps runs that file in a fresh process (which writes its pid and its run); a run that
-    fails (common.run_python's, which freed_memory.py and step_parts.py run their children with) and a folder
-    without the script are one-line exits."""
+    fails (common.run_python's, which contention.py, freed_memory.py and step_parts.py run their children with, in
+    the environment given) and a folder without the script are one-line exits."""
     import pytest
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from common import print_ratios, run_python, script_from, script_sps
@@ -76,6 +76,7 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
     with pytest.raises(SystemExit, match="exited 2: .*--batch-size must be"):
         script_sps(before, flags + ["--batch-size", "0"], 20)
     assert int(run_python("-c", "import os; print(os.getpid())")) != os.getpid()  # what the child printed
+    assert run_python("-c", "import os; print(os.environ['RDE_X'])", env={**os.environ, "RDE_X": "7"}) == "7\n"
     print_ratios({"a": [2.0, 3.0, 4.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
     assert capsys.readouterr().out.strip().endswith("a/b by round: 2.00 3.00 2.00; of the medians: 3.00")
     with pytest.raises(SystemExit, match=f"--before: no rde_sac.py in {tmp_path}"):
