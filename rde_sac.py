@@ -11,7 +11,6 @@ of the member reset longest ago (Sec. 3.2, Eq. 2). Algorithm 1 is the training l
 """
 import argparse
 import csv
-import ctypes
 import difflib
 import fcntl
 import json
@@ -27,6 +26,8 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 import torch.nn as nn
+from tqdm import tqdm
+from torch.optim.adam import adam  # torch.optim.Adam's functional form
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
@@ -40,39 +41,39 @@ def arguments():
     g("--env", "--env-id", dest="env", default="humanoid-run",
       help="DMC task as the paper names it (domain-task, Table 5) or a gymnasium id (Pendulum-v1)")
     g("--exp-name", default="rde_sac", help="name used in the default run folder")
-    g("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
+    g("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of python, numpy, torch and the environment")
     g("--cuda", action=on_off, default=True, help="use CUDA if available")
     g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
-    g("--total-timesteps", type=integer, default=1_000_000, help="environment steps")
+    g("--total-timesteps", type=number(int, 1), default=1_000_000, help="environment steps")
     g = p.add_argument_group("SAC (defaults: Table 4)").add_argument
-    g("--learning-starts", type=integer, default=5000, help="initial steps of uniform random actions")
-    g("--batch-size", type=integer, default=1024, help="minibatch size")
-    g("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
-    g("--gamma", type=float, default=0.99, help="discount factor")
-    g("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
-    g("--lr", type=float, default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
-    g("--hidden-size", type=integer, default=1024, help="units of each of the 2 hidden layers")
-    g("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
+    g("--learning-starts", type=number(int, 0), default=5000, help="initial steps of uniform random actions")
+    g("--batch-size", type=number(int, 1), default=1024, help="minibatch size")
+    g("--buffer-size", type=number(int, 1), default=1_000_000, help="replay buffer capacity")
+    g("--gamma", type=number(float, 0, 1), default=0.99, help="discount factor")
+    g("--tau", type=number(float, 0, 1, above=True), default=0.005, help="target smoothing, applied every gradient step")
+    g("--lr", type=number(float, 0, above=True), default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
+    g("--hidden-size", type=number(int, 1), default=1024, help="units of each of the 2 hidden layers")
+    g("--alpha-init", type=number(float, 0, above=True), default=1.0, help="initial entropy temperature")
     g = p.add_argument_group("RDE (defaults: Table 4)").add_argument
-    g("--num-members", type=integer, default=2, help="ensemble size N (1 = SAC or SR+SAC)")
-    g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g("--reset-interval", type=integer, default=400_000,
+    g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = SAC or SR+SAC)")
+    g("--replay-ratio", type=number(float, 0, above=True), default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=number(int, 0), default=400_000,
       help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
-    g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2")
-    g("--prime-updates", type=integer, default=0, help="not the paper's: a burst of this many extra gradient steps "
+    g("--beta", type=number(), default=50.0, help="action-select coefficient of Eq. 2")
+    g("--prime-updates", type=number(int, 0), default=0, help="not the paper's: a burst of this many extra gradient steps "
       "when learning starts, on the first transitions alone (Nikishin et al. 2022, Sec. 3's heavy priming), which "
       "the schedule (grad_step, resets) does not count; 0 = none")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
-    g("--eval-interval", type=integer, default=10_000, help="environment steps between evaluations")
-    g("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
+    g("--eval-interval", type=number(int, 1), default=10_000, help="environment steps between evaluations")
+    g("--eval-episodes", type=number(int, 1), default=5, help="episodes per evaluation")
     g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
     g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
     g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
-    g("--threads", type=integer, default=0, help="torch's CPU threads; 0: as many as the cores other processes "
+    g("--threads", type=number(int, 0), default=0, help="torch's CPU threads; 0: as many as the cores other processes "
       "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
-    g("--checkpoint-interval", type=integer, default=100_000,
+    g("--checkpoint-interval", type=number(int, 0), default=100_000,
       help="env steps between checkpoints, each written at the next episode end; 0 = none")
     g("--checkpoint-buffer", choices=["yes", "no"], default="yes",
       help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, which changes "
@@ -172,69 +173,46 @@ class Ensemble(nn.Module):
             target.lerp_(source, tau)
 
 
-class EnsembleAdam(torch.optim.Optimizer):
+class EnsembleAdam:
     """torch.optim.Adam over parameters whose dim 0 is the member, with a step count per member of every parameter,
-    so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's. The parameters,
-    their gradients and the state live in flat tensors, each parameter's a view of them; a step is one call of
-    torch's fused Adam kernel (torch.optim.Adam(fused=True)'s) over a block per (parameter, member), each block
-    with its own step count. Build it once the parameters are on their device; its zero_grad zeroes the gradients
-    in place (they stay views)."""
-    STATE = ["exp_avg", "exp_avg_sq"]
+    so that `reset_member` can give one member (in all parameters or some) a fresh Adam's state. A step is one call
+    of torch's fused Adam (its public functional form) over every member's slice of every parameter and gradient:
+    views made once, as the gradients are kept (zero_grad zeroes them) and a load copies into the state."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
-        super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
-        self.flatten()
+        self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
+        for p in self.params:
+            p.grad = torch.zeros_like(p)
+        self.state = {p: dict(step=torch.zeros(p.shape[0], device=p.device),  # float32 counts, as torch's Adam
+                              exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p)) for p in self.params}
+        self.slices = [[t for p in self.params for t in get(p).unbind(0)] for get in [  # member k of parameter j
+            lambda p: p, lambda p: p.grad, *[lambda p, key=key: self.state[p][key] for key in self.state[p]]]]
 
-    @torch.no_grad()
-    def flatten(self):
-        (group,) = self.param_groups
-        params, N = group["params"], group["params"][0].shape[0]
-        self.flat = {"param": torch.cat([p.flatten() for p in params])}
-        self.flat.update({key: torch.zeros_like(self.flat["param"]) for key in ["grad", *self.STATE]})
-        self.flat["step"] = torch.zeros(len(params), N, device=params[0].device)  # float32, as torch's Adam counts
-        views = {key: [v.view_as(p) for v, p in zip(value.split([p.numel() for p in params]), params)]
-                 for key, value in self.flat.items() if key != "step"}
-        views["step"] = list(self.flat["step"])
-        self.grads, self.views = views["grad"], []  # self.views: each parameter's state, load_state_dict's target
-        for j, p in enumerate(params):
-            p.data, p.grad = views["param"][j], views["grad"][j]
-            self.views.append({key: views[key][j] for key in ["step", *self.STATE]})
-            self.state[p] = dict(self.views[j])
-        # Block j * N + k: member k of parameter j, a view of the flat tensors (the fused kernel takes tensor lists).
-        self.blocks = {key: [b for v in value for b in v.unbind(0)] for key, value in views.items()}
-
-    def zero_grad(self, set_to_none=True):
-        """All gradients to 0 in one op; they stay attached, as views of the flat gradient, whatever set_to_none."""
-        self.flat["grad"].zero_()
-        for p, g in zip(self.param_groups[0]["params"], self.grads):
-            p.grad = g
+    def zero_grad(self):
+        for p in self.params:
+            p.grad.zero_()
 
     @torch.no_grad()
     def step(self):
-        (group,), b = self.param_groups, self.blocks
-        (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-        self.flat["step"] += 1
-        torch._fused_adam_(b["param"], b["grad"], b["exp_avg"], b["exp_avg_sq"], [], b["step"], amsgrad=False,
-                           lr=lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps, maximize=False)
-
-    step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
+        param, grad, step, exp_avg, exp_avg_sq = self.slices
+        adam(param, grad, exp_avg, exp_avg_sq, [], step, fused=True, amsgrad=False, beta1=self.betas[0],
+             beta2=self.betas[1], lr=self.lr, weight_decay=0.0, eps=self.eps, maximize=False)
 
     @torch.no_grad()
     def reset_member(self, k, params=None):
         """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
-        for p in self.state if params is None else params:
+        for p in self.params if params is None else params:
             for value in self.state[p].values():
                 value[k] = 0
 
+    def state_dict(self):
+        return [self.state[p] for p in self.params]
+
     @torch.no_grad()
-    def load_state_dict(self, state_dict):
-        """torch's, then the loaded state copied into the flat tensors (torch's load makes new ones). The bias
-        corrections that states saved on 2026-12-16 also hold are left out: the kernel takes them from the counts."""
-        super().load_state_dict(state_dict)
-        for p, views in zip(self.param_groups[0]["params"], self.views):
-            loaded, self.state[p] = self.state[p], dict(views)
-            for key, value in views.items():
-                value.copy_(loaded[key])
+    def load_state_dict(self, saved):
+        for p, state in zip(self.params, saved, strict=True):
+            for key, value in self.state[p].items():
+                value.copy_(state[key])  # in place, on the parameters' device: the step's views stay valid
 
 
 def make_optimizers(ens, lr):
@@ -368,12 +346,12 @@ STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss"]  # sac_update's, per
 def sac_update(ens, optimizers, batch, gamma, tau, target_entropy):
     """One gradient step of every member. Returns detached per-member STATS [4, N] (no host sync)."""
     qf_loss, qf_value = critic_loss(ens, batch, gamma)
-    optimizers["critic"].zero_grad(set_to_none=True)
+    optimizers["critic"].zero_grad()
     qf_loss.sum().backward()
     optimizers["critic"].step()
     actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy)
-    optimizers["actor"].zero_grad(set_to_none=True)
-    optimizers["alpha"].zero_grad(set_to_none=True)
+    optimizers["actor"].zero_grad()
+    optimizers["alpha"].zero_grad()
     (actor_loss.sum() + alpha_loss.sum()).backward()
     optimizers["actor"].step()
     optimizers["alpha"].step()
@@ -422,16 +400,14 @@ def main(argv=None):
     loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
                            stats_sum=torch.zeros(len(STATS), N, device=device), stats_count=0,
                            chosen_counts=torch.zeros(N, dtype=torch.long, device=device), checkpointed_at=0,
-                           rows={"progress": 0, "evals": 0, "resets": 0})
+                           log_bytes={"progress": 0, "evals": 0, "resets": 0})
     if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
-        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb,
-                               args.checkpoint_interval, loop)
+        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb, loop)
     log = RunLog(args, device, loop, {
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_length", "SPS", *STATS, "oldest",
                      *[f"alpha_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
         "evals": ["global_step", "return_mean", "return_std"], "resets": ["global_step", "grad_step", "member"]},
-        STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, device={device}",
-        "--hidden-size 256 --batch-size 256 --total-timesteps 100000")
+        STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, device={device}")
     checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
     try:
         reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
@@ -479,7 +455,7 @@ def main(argv=None):
             if t == args.total_timesteps and args.save_model:
                 save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
             reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
-            log.step(loop)
+            log.bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
         sys.exit(130)
@@ -496,43 +472,22 @@ def reset_due(ens, optimizers, loop, reset_interval, rr, log):
         k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
         reset_member(ens, optimizers, k)
         loop.num_resets += 1
-        log.reset(loop, k)
+        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
+                  f"reset member {k}")
 
 
 # ---------------------------------------------------------------------------------------------
 # The edges: arguments, environments, the run folder, logs and checkpoints.
 def parse_args(argv=None):
-    """The command line (or, with --resume, the run's config.json), every value checked: one line, exit 2."""
-    p = arguments()
+    """The command line (--resume: the run's own, see `resumed`), checked flag by flag in `arguments`; then the task."""
+    p, argv = arguments(), sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)
     if args.resume:
-        args = resumed(p, args, "rde_sac")
-    for name in ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
-                 "eval_episodes"]:
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.replay_ratio > 0:
-        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if min(args.reset_interval, args.learning_starts, args.checkpoint_interval, args.prime_updates) < 0:
-        p.error("--reset-interval, --learning-starts, --checkpoint-interval and --prime-updates must be >= 0")
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and args.alpha_init > 0):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
-    args.env_id = resolve_env_id(args.env, p.error)
+        return resumed(p, args, "rde_sac", parse_args)
+    args.argv, args.script, args.env_id = argv, "rde_sac", resolve_env_id(args.env, p.error)
     if args.lr is None:
         args.lr = 1e-4 if args.env_id == "dm_control/humanoid-run-v0" else 3e-4  # Table 4, on the resolved task
-    if not (args.lr > 0 and all(math.isfinite(v) for v in (args.lr, args.alpha_init, args.beta))):
-        p.error(f"need --lr > 0 and finite --lr, --alpha-init and --beta, got {args.lr}, {args.alpha_init}, "
-                f"{args.beta}")
-    if args.threads < 0:
-        p.error(f"--threads must be >= 0, got {args.threads}")
-    if not 0 <= args.seed < 2**32:
-        p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
-    args.script, args.method = "rde_sac", method_name("SAC", args.num_members, args.reset_interval)
-    if args.tensorboard:
-        try:
-            import torch.utils.tensorboard  # noqa: F401
-        except ImportError:
-            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
+    args.method = method_name("SAC", args.num_members, args.reset_interval)
     return args
 
 
@@ -592,10 +547,10 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, fresh):
+def load_checkpoint(path, ens, optimizers, rb, fresh):
     """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
     if the file is missing, truncated, corrupt, or from another script or ensemble size."""
-    state = read_checkpoint(path, "rde_sac", ens.num_members, checkpoint_interval)
+    state = read_checkpoint(path, "rde_sac", ens.num_members)
     if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
         usage_error(f"{path} was written by another version of rde_sac.py (its loop state differs); resume it "
                     f"with that version")
@@ -628,28 +583,24 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def usage_error(message):
-    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
+def usage_error(message):  # bad input found after parsing (a run folder, a checkpoint): as argparse's
     Parser(prog=os.path.basename(__file__)).error(message)
 
 
-def integer(text):
-    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
-    if not value.is_integer():
-        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
-    return int(value)
-
-
-def ratio(text):
-    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
-    try:
-        return float(Fraction(text))
-    except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
+def number(kind=float, low=-math.inf, high=math.inf, above=False):
+    """argparse type of a finite number in [low, high] (above low with `above`), written as the paper's tables write
+    it (1e6, 1_000_000) or as a fraction (a replay ratio of 1/3); a count (kind int) must be whole."""
+    def parse(text):
+        try:
+            value = Fraction(text)
+            if low <= value <= high and not (above and value == low) and (kind is float or value.denominator == 1):
+                return kind(value)
+        except (ValueError, ZeroDivisionError, OverflowError):
+            pass
+        bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
+        kind_name = "whole" if kind is int else "finite"
+        raise argparse.ArgumentTypeError(f"need a {kind_name} number {' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
+    return parse
 
 
 def method_name(base, num_members, reset_interval):
@@ -661,52 +612,41 @@ def method_name(base, num_members, reset_interval):
 
 
 def did_you_mean(name, candidates):
-    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
     close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
     return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
-def resumed(p, args, script):
-    """--resume: the run's own config.json; flags added since the run was started take their defaults, and only
-    --cuda and --progress-bar come from the command line."""
+def resumed(p, args, script, parse_args):
+    """--resume RUN_DIR: the run's own command line (config.json's argv) parsed again, every check included, with
+    --cuda and --progress-bar from today's. Refused in one line: other flags today, a run recorded without its command
+    line, and one whose command line now gives values other than config.json's (a default changed since)."""
+    defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
+    today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
+    if today:
+        fail(f"a run goes on with its own settings: leave out --{', --'.join(today).replace('_', '-')}")
     try:
         with open(os.path.join(args.resume, "config.json")) as f:
             config = json.load(f)
     except (OSError, ValueError) as e:
-        p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
+        fail(f"cannot read its config.json ({type(e).__name__})")
     if not isinstance(config, dict) or config.get("script") != script:
-        p.error(f"--resume {args.resume}: not a run of {script}.py")
-    defaults = vars(p.parse_args([]))
-    for key in ["env", "seed", "total_timesteps", "num_members", "replay_ratio", "reset_interval"]:  # every run's
-        if key not in config:
-            p.error(f"--resume {args.resume}: its config.json lacks '{key}'; a default would change the run")
-    for action in p._actions:  # every value as its flag would take it
-        value, fits = config.get(action.dest), True
-        if value is None or action.dest == "help":
-            continue
-        if isinstance(action.default, bool) or action.type is None:  # an untyped flag may be resolved to a number
-            fits = isinstance(value, bool) if isinstance(action.default, bool) else type(value) in (str, int, float)
-        else:
-            try:
-                fits = not isinstance(value, bool) and action.type(str(value)) == value
-            except (argparse.ArgumentTypeError, ValueError):
-                fits = False
-        if not fits or (action.choices and value not in action.choices):
-            p.error(f"--resume {args.resume}: its config.json gives {action.dest} as {value!r}, which "
-                    f"{action.option_strings[0]} does not take")
-    values = {**defaults, **config}
-    values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
-    values.pop("device", None)
-    return argparse.Namespace(**values)
+        fail(f"not a run of {script}.py")
+    if not isinstance(config.get("argv"), list) or not all(isinstance(a, str) for a in config["argv"]):
+        fail(f"its config.json holds no command line (an older {script}.py's run)")
+    run = vars(parse_args(config["argv"]))
+    changed = [f"{k} {run.get(k, 'unknown')!r} (config.json: {config.get(k, 'unknown')!r})" for k in
+               sorted({*config, *run} - {"device", "cuda", "progress_bar"}) if run.get(k, "?") != config.get(k, "?")]
+    if changed:
+        fail(f"its command line now gives {', '.join(changed)}; resume it with the {script}.py that started it")
+    return argparse.Namespace(**{**run, "resume": args.resume, "cuda": args.cuda, "progress_bar": args.progress_bar})
 
 
 RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
 
 
 def claim_run_dir(args, device):
-    """The run folder, locked for this process (a lock the system drops when the process ends, however it ends).
-    A new run never takes a folder holding another run's logs (one line) unless --overwrite, which removes them;
-    then config.json is written. Returns the folder and its lock."""
+    """The run folder, locked until this process ends, however it ends. A new run refuses one holding another run's
+    logs unless --overwrite (which removes them), then writes config.json."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -717,98 +657,84 @@ def claim_run_dir(args, device):
         usage_error(f"{run_dir} is in use by another run that is still going")
     except OSError as e:
         usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
+    found = [] if args.resume else sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events."))
+    if found and not args.overwrite:
+        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, --resume "
+                    f"{run_dir} to continue that run, or --overwrite to replace it")
+    for f in found:
+        os.remove(os.path.join(run_dir, f))
     if not args.resume:
-        found = sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events.out.tfevents."))
-        if found and not args.overwrite:
-            usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
-                        f"--resume {run_dir} to continue that run, or --overwrite to replace it")
-        for f in found:
-            os.remove(os.path.join(run_dir, f))
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
     return run_dir, lock
 
 
-def read_checkpoint(path, script, num_members, checkpoint_interval):
+def read_checkpoint(path, script, num_members):
     """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
     except FileNotFoundError:
-        run_dir = os.path.dirname(path)
-        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
-                    if checkpoint_interval == 0 else
-                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
-                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
+        usage_error(f"{os.path.dirname(path)} has no checkpoint to resume from: the first is written at the first "
+                    f"episode end after --checkpoint-interval steps (0: none)")
     except Exception as e:
         usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != script:
-        usage_error(f"{path} was not written by {script}.py")
-    if state["num_members"] != num_members:
-        usage_error(f"{path} holds {state['num_members']} members, the run's config {num_members}")
+    if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
+        usage_error(f"{path} was not written by {script}.py with --num-members {num_members}")
     return state
 
 
 class RunLog:
-    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, every row
-    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines printed above it. On
-    --resume each CSV is cut, atomically, to the rows the checkpoint counts (loop.rows, kept here)."""
+    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, each row
+    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines above it. On --resume
+    every CSV is checked, then each is cut to the bytes the checkpoint counts (loop.log_bytes)."""
 
-    def __init__(self, args, device, loop, fields, stats, title, quick_run):
-        self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
-        self.run_dir, self.lock = claim_run_dir(args, device)
-        paths, kept = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}, {}
-        for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
-            try:
-                with open(path, newline="") as f:
-                    kept[name] = f.readlines()[:loop.rows[name] + 1]
-            except OSError as e:
-                usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
-            if len(kept[name]) < loop.rows[name] + 1 or not kept[name][-1].endswith("\n"):
-                usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was cut or "
-                            f"replaced; start the run again in another folder")
-        for name, columns in fields.items():
-            path = paths[name]
+    def __init__(self, args, device, loop, fields, stats, title):
+        try:
+            tb = args.tensorboard and __import__("torch.utils.tensorboard", fromlist=["SummaryWriter"]).SummaryWriter
+        except ImportError:
+            usage_error("--tensorboard needs the tensorboard package: pip install tensorboard")
+        self.stats, (self.run_dir, self.lock) = stats, claim_run_dir(args, device)
+        paths = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}
+        for path, size in zip(paths.values(), loop.log_bytes.values()) if args.resume else []:  # all before any cut
+            if not os.path.isfile(path) or os.path.getsize(path) < size:
+                usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start the run "
+                            f"again in another folder")
+        self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
+        self.writers = {name: csv.DictWriter(f, fieldnames=fields[name]) for name, f in self.files.items()}
+        for name, f in self.files.items():
             if args.resume:
-                with open(path + ".tmp", "w", newline="") as f:
-                    f.writelines(kept[name])
-                os.replace(path + ".tmp", path)  # atomic: the whole log or the cut one, never half of it
-            self.files[name] = open(path, "a" if args.resume else "w", newline="")
-            self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
-            if not args.resume:
-                self.writers[name].writeheader()
-                self.files[name].flush()
-        if args.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+                f.truncate(loop.log_bytes[name])  # the rows written after the checkpoint go
+            else:
+                self.write(loop, name, None)
+        self.tb = tb and tb(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
         print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
               file=sys.stderr, flush=True)  # on its own line, before the bar
-        from tqdm import tqdm
         self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
                         unit="step", mininterval=1.0)
-        self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
-        self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
-        keep_freed_memory()
-        self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
+        omp = os.environ.get("OMP_NUM_THREADS", "")
+        fixed = args.threads or (int(omp) if omp.isdigit() else 0)  # else the count adapts: fit_threads
+        torch.set_num_threads(fixed or torch.get_num_threads())
+        self.seen = None if fixed or not os.path.exists("/proc/stat") else fit_threads()
+        self.last_row = [time.time(), loop.global_step]  # SPS since then; an evaluation moves the time on
 
-    def write(self, loop, name, row):
-        self.writers[name].writerow(row)
+    def write(self, loop, name, row, line=None):
+        """A row of log `name` (None: its header), its numbers to TensorBoard, and `line` printed above the bar."""
+        self.writers[name].writerow(row) if row else self.writers[name].writeheader()
         self.files[name].flush()
-        loop.rows[name] += 1
-        for key, value in row.items() if self.tb and name != "resets" else []:
+        loop.log_bytes[name] = self.files[name].tell()
+        for key, value in row.items() if row and self.tb and name != "resets" else []:
             if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
                 group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
                 self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
-
-    def rate(self, since, step):
-        """Env steps per second since `since` (time, env step, eval seconds), evaluation time left out."""
-        return (step - since[1]) / max(time.time() - since[0] - (self.eval_seconds - since[2]), 1e-9)
+        if line:
+            self.bar.write(f"step {loop.global_step}: {line}")
 
     def episode(self, loop, extra):
-        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen;
-        then the sums start again for the next one."""
-        counts, step = loop.chosen_counts.tolist(), loop.global_step
-        row = {"global_step": step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
-               "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
+        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen, env
+        steps per second since the last row; then the sums start again for the next episode."""
+        counts, (start, step), now = loop.chosen_counts.tolist(), self.last_row, time.time()
+        row = {"global_step": loop.global_step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
+               "episodic_length": loop.ep_length, "SPS": round((loop.global_step - step) / max(now - start, 1e-9), 1),
                "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
                **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
         means = (loop.stats_sum / loop.stats_count).tolist() if loop.stats_count else []  # [stats, N]
@@ -819,99 +745,46 @@ class RunLog:
             row[name] = sum(values) / len(values)
         self.write(loop, "progress", row)
         self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
-        self.last_row = (time.time(), step, self.eval_seconds)
-        self.threads.fit()
+        self.last_row, self.seen = [now, loop.global_step], self.seen and fit_threads(self.seen)
         loop.stats_sum.zero_()
         loop.chosen_counts.zero_()
         loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
 
-    def stop(self, loop, what):
-        """A value that is not finite ends the run: one line, exit status 1; its logs and last checkpoint stay."""
+    def evaluation(self, loop, row, seconds):
+        self.last_row[0] += seconds  # SPS counts training time only
+        self.write(loop, "evals", {"global_step": loop.global_step, **row},
+                   "eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
+
+    def stop(self, loop, what):  # a value that is not finite: one line, exit status 1, logs and checkpoint kept
         self.bar.close()
         sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
                  f"and its last checkpoint are kept in {self.run_dir}")
 
-    def evaluation(self, loop, row, seconds):
-        self.write(loop, "evals", {"global_step": loop.global_step, **row})
-        self.eval_seconds += seconds
-        self.bar.write(f"step {loop.global_step}: eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
-
-    def reset(self, loop, member):
-        self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
-        self.bar.write(f"step {loop.global_step}: reset member {member}")
-
-    def step(self, loop):
-        """The bar moves on; 100 env steps after this process's first update, what the rest of the run costs (paper
-        scale on a CPU takes weeks, benchmarks/throughput.py times Table 4's step: then it says what to do)."""
-        self.bar.update(1)
-        if self.first_update is None and loop.grad_step:
-            self.first_update = (time.time(), loop.global_step, self.eval_seconds)
-        elif self.first_update and loop.global_step == self.first_update[1] + 100:
-            rate, left = self.rate(self.first_update, loop.global_step), self.total - loop.global_step
-            hint = f"; paper scale needs a GPU (--cuda), or a quick CPU run: {self.quick_run}"
-            self.bar.write(f"{rate:.1f} env steps/s after the first updates: the remaining {left} steps take about "
-                           f"{left / rate / 3600:.1f} h" + (hint if left / rate > 86400 and self.cpu else ""))
-
     def close(self):
         os.close(self.lock)
-        self.bar.close()
-        for f in self.files.values():
+        for f in [self.bar, *self.files.values(), *([self.tb] if self.tb else [])]:
             f.close()
-        if self.tb:
-            self.tb.close()
 
 
-def keep_freed_memory():
-    """glibc hands a freed block over 128 KiB back to the system, and the next update takes it again at a page fault
-    per 4 KiB: half a million faults in a 2,200-step MiniGrid run at N = 2, a tenth of its time (docs/speed.md).
-    Kept instead: blocks under 32 MiB come from the heap, whose free top goes back only past 256 MiB. Linux (glibc)
-    only; True where it was set."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(None)
-        return libc.mallopt(-3, 32 << 20) == 1 and libc.mallopt(-1, 256 << 20) == 1  # M_MMAP_, M_TRIM_THRESHOLD
-    except (OSError, AttributeError):  # a libc without mallopt
-        return False
+CORES = torch.get_num_threads()  # torch's own count, one per core, read at import: the most a run takes
 
 
-class Threads:
-    """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the last
-    look, less this process's own CPU time (at most torch's default). One thread per core, torch's way, spins waiting
-    for a core another busy process holds: 11x slower beside one on 2 cores (docs/speed.md). The count does not
-    change a run's numbers (the same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it instead."""
-
-    DEFAULT = torch.get_num_threads()  # torch's own count, read at import: a run may have changed it since
-
-    def __init__(self, threads):
-        env = os.environ.get("OMP_NUM_THREADS", "")
-        self.fixed, self.cores, self.last = threads or (int(env) if env.isdigit() else 0), self.DEFAULT, None
-        torch.set_num_threads(self.fixed or self.cores)
-        if not self.fixed and os.path.exists("/proc/stat"):
-            self.last = self.read()
-            time.sleep(0.5)
-            self.fit()
-
-    @staticmethod
-    def read():
-        with open("/proc/stat") as f:
-            ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
-        return sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])  # ticks, idle ticks, own CPU seconds
-
-    def fit(self):
-        if self.last is None:
-            return
-        now = self.read()
-        total, idle, own = (a - b for a, b in zip(now, self.last))
-        hz = os.sysconf("SC_CLK_TCK")
-        seconds = total / hz / (os.cpu_count() or 1)  # wall time since the last look
-        if seconds < 0.5:  # a few clock ticks tell nothing: the next look is longer
-            return
-        self.last = now
-        others = ((total - idle) / hz - own) / seconds  # cores that other processes keep busy
-        # One thread too many spins against the busy process and starves it (which hides it); one too few costs at
-        # most 1.5x: a process keeping over a quarter of a core busy costs a thread.
-        torch.set_num_threads(max(1, min(self.cores, self.cores - math.ceil(others - 0.25))))
+def fit_threads(seen=None):
+    """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the look
+    `seen`, less this process's own CPU time; a process keeping over a quarter of a core busy costs a thread (torch's
+    one per core spins against it: 11x slower beside one, docs/speed.md). A run starts on one thread, so that runs
+    started together do not each see idle cores, and looks again at every progress row; the count never changes a
+    run's numbers. Returns this look, for the next."""
+    with open("/proc/stat") as f:
+        ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+    now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
+    total, idle, own = (a - b for a, b in zip(now, seen or now))
+    wall = total / hz / (os.cpu_count() or 1)  # seconds since the last look
+    if seen and wall < 0.5:  # a few clock ticks tell nothing: the next look is longer
+        return seen
+    others = ((total - idle) / hz - own) / wall if seen else CORES  # cores that other processes keep busy
+    torch.set_num_threads(max(1, min(CORES, CORES - math.ceil(others - 0.25))))
+    return now
 
 
 if __name__ == "__main__":

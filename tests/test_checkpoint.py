@@ -108,18 +108,28 @@ def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(r
     assert logs(run_dir) == uninterrupted
 
 
-def test_a_run_from_before_a_flag_existed_resumes_with_that_flags_default(reference, tmp_path):
-    """config.json of an older run lacks the flags added since; --resume gives them their defaults. Every script
-    reads --tensorboard on resume, so a default left out fails in each of them."""
+def test_resume_refuses_what_it_cannot_honour_in_one_line_and_leaves_the_folder_as_it_was(reference, tmp_path):
+    """--resume re-parses the run's own command line (config.json's argv): a flag given today, a default changed since
+    (here: config.json's gamma differs from what the command line now gives), a value edited into config.json and a
+    run recorded without its command line (an older version's) are each refused, naming what differs."""
     script, ref_dir = reference
-    run_dir = str(tmp_path / "older")
+    run_dir = str(tmp_path / "run")
     shutil.copytree(ref_dir, run_dir)
-    config = json.load(open(os.path.join(run_dir, "config.json")))
-    for newer in ["overwrite", "tensorboard", "reward_scale", "entropy_constraint"]:
-        config.pop(newer, None)
-    json.dump(config, open(os.path.join(run_dir, "config.json"), "w"))
-    load(script).main(["--resume", run_dir, "--no-progress-bar"])
-    assert logs(run_dir) == logs(ref_dir)
+    path = os.path.join(run_dir, "config.json")
+    config = json.load(open(path))
+    assert config["argv"] == TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", ref_dir]
+    for damaged, today, message in [
+            (config, ["--total-timesteps", "9000"], "a run goes on with its own settings: leave out --total-timesteps"),
+            ({**config, "gamma": 0.98}, [], "its command line now gives gamma 0.99 (config.json: 0.98)"),
+            ({**config, "total_timesteps": 5000}, [], f"total_timesteps {TOTAL} (config.json: 5000)"),
+            ({k: v for k, v in config.items() if k != "argv"}, [], "its config.json holds no command line"),
+            ({**config, "argv": ["--seed", 3]}, [], "its config.json holds no command line")]:
+        json.dump(damaged, open(path, "w"))
+        before = folder_digest(run_dir)
+        r = run_cli(script, "--resume", run_dir, *today)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+        assert folder_digest(run_dir) == before
 
 
 def test_resume_without_the_buffer_runs_on(reference, tmp_path):
@@ -244,14 +254,14 @@ def test_resume_refuses_a_log_shorter_than_its_checkpoint_counts_and_leaves_the_
     for name, cut in [("progress.csv", lambda lines: []), ("evals.csv", lambda lines: lines[:2]),
                       ("resets.csv", lambda lines: lines[:-1] + [lines[-1][:-3]])]:  # emptied, rows lost, half a row
         path = os.path.join(run_dir, name)
-        whole = open(path).read()
-        open(path, "w").writelines(cut(whole.splitlines(keepends=True)))
+        whole = open(path, "rb").read()  # bytes: the CSVs end their rows in \r\n
+        open(path, "wb").writelines(cut(whole.splitlines(keepends=True)))
         before = folder_digest(run_dir)
         r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
         lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and f"{path} holds fewer rows than" in lines[0], r.stderr
+        assert r.returncode == 2 and len(lines) == 1 and f"{path} is shorter than its checkpoint counts" in lines[0], r.stderr
         assert folder_digest(run_dir) == before
-        open(path, "w").write(whole)
+        open(path, "wb").write(whole)
     r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
     assert r.returncode == 0, r.stderr
 
@@ -262,11 +272,12 @@ def test_resume_refuses_a_config_json_of_wrong_values_or_missing_a_runs_key_in_o
     load(script).main(TINY[script] + ["--total-timesteps", "500", "--log-dir", run_dir])
     path = os.path.join(run_dir, "config.json")
     config = json.load(open(path))
-    for damaged, message in [({**config, "seed": "one"}, "gives seed as 'one', which --seed does not take"),
-                             ({**config, "batch_size": [32]}, "gives batch_size as [32], which --batch-size does"),
-                             ({**config, "env": ["Pendulum-v1"]}, "gives env as ['Pendulum-v1'], which --env"),
-                             ({**config, "tensorboard": "no"}, "gives tensorboard as 'no', which --tensorboard"),
-                             ({k: v for k, v in config.items() if k != "seed"}, "lacks 'seed'"),
+    for damaged, message in [({**config, "seed": "one"}, "seed 1 (config.json: 'one')"),
+                             ({**config, "batch_size": [32]}, "batch_size 32 (config.json: [32])"),
+                             ({**config, "env": [config["env"]]}, f"env '{config['env']}' (config.json: ['"),
+                             ({**config, "tensorboard": "no"}, "tensorboard False (config.json: 'no')"),
+                             ({k: v for k, v in config.items() if k != "seed"}, "seed 1 (config.json: 'unknown')"),
+                             ({**config, "script": "rde_other"}, "not a run of"),
                              ([config], "not a run of")]:
         json.dump(damaged, open(path, "w"))
         before = folder_digest(run_dir)

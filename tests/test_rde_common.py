@@ -194,58 +194,46 @@ def test_ensemble_adam_state_follows_its_parameters_device_after_a_load(R):
     assert state["step"].dtype == torch.float32  # torch.optim.Adam's counts: exact up to 2^24 steps
 
 
-def test_ensemble_adam_holds_its_parameters_and_gradients_in_one_flat_tensor_each(R):
-    """The parameters and gradients are views of the flat tensors that the step works on: a write to a parameter
-    reaches the optimizer, a backward reaches its flat gradient, also after a zero_grad(set_to_none=True)."""
-    w, b = torch.nn.Parameter(torch.randn(2, 3, 4)), torch.nn.Parameter(torch.randn(2, 4))
-    opt = R.EnsembleAdam([w, b], lr=1e-2)
-    assert opt.flat["param"].shape == (32,)
-    with torch.no_grad():
-        w[1, 2, 3] = 7.0
-    assert opt.flat["param"][23] == 7.0  # w first, member by member
-    opt.zero_grad(set_to_none=True)
-    (w[1].sum() + 2 * b[0].sum()).backward()
-    assert torch.equal(opt.flat["grad"], torch.tensor([0.0] * 12 + [1.0] * 12 + [2.0] * 4 + [0.0] * 4))
-    before = opt.flat["param"].clone()
-    opt.step()
-    assert torch.equal((opt.flat["param"] - before) != 0, opt.flat["grad"] != 0)  # what carried a gradient moved
-    assert torch.equal(torch.cat([w.detach().flatten(), b.detach().flatten()]), opt.flat["param"])
-
-
-def test_ensemble_adam_resumes_a_state_saved_with_bias_corrections_as_torch_adam_would(R):
-    """Checkpoints written on 2026-12-16 also hold the bias corrections 1 - beta^t per element: loaded, they are
-    left out (the fused kernel takes them from the step counts), and the next steps are torch.optim.Adam's."""
+def test_ensemble_adam_loaded_goes_on_as_the_optimizer_it_was_saved_from(R):
+    """A checkpoint's optimizer state is copied into the optimizer's own tensors, which its step works on (views of
+    each member's slice, made once): after a load, the next steps are the uninterrupted optimizer's, bit for bit."""
     torch.manual_seed(0)
-    w = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
-    ref = torch.optim.Adam([w.detach()[0].clone().requires_grad_(True)], lr=1e-2)
-    opt = R.EnsembleAdam([w], lr=1e-2)
-    for _ in range(7):
-        for o, x in [(opt, w), (ref, ref.param_groups[0]["params"][0])]:
+    w, b = torch.nn.Parameter(torch.randn(2, 3, 4)), torch.nn.Parameter(torch.randn(2, 4))
+    copy = [torch.nn.Parameter(x.detach().clone()) for x in (w, b)]
+    opt, loaded = R.EnsembleAdam([w, b], lr=1e-2), R.EnsembleAdam(copy, lr=1e-2)
+
+    def steps(o, params, n):
+        for _ in range(n):
             o.zero_grad()
-            (x.sin().sum() * 3).backward()
+            (params[0].sin().sum() + (params[1] ** 2).sum()).backward()
             o.step()
-    saved = opt.state_dict()
-    for state in saved["state"].values():
-        state["bias_correction1"], state["bias_correction2"] = torch.full((2, 5), 0.5), torch.full((2, 5), 0.5)
-    w2 = torch.randn(2, 5, dtype=torch.float64, requires_grad=True)
+    steps(opt, [w, b], 5)
+    opt.reset_member(1, [w])
+    saved = copy_of = {k: v.clone() for k, v in opt.state[w].items()}
     with torch.no_grad():
-        w2.copy_(w)
-    loaded = R.EnsembleAdam([w2], lr=1e-2)
-    loaded.load_state_dict(saved)
-    assert set(loaded.state[w2]) == {"step", "exp_avg", "exp_avg_sq"}
-    for _ in range(3):
-        for o, x in [(loaded, w2), (ref, ref.param_groups[0]["params"][0])]:
-            o.zero_grad()
-            (x.sin().sum() * 3).backward()
-            o.step()
-    assert torch.allclose(w2[0], ref.param_groups[0]["params"][0], rtol=1e-9, atol=1e-12)
+        for x, y in zip(copy, (w, b)):
+            x.copy_(y)
+    loaded.load_state_dict(opt.state_dict())
+    assert all(torch.equal(loaded.state[copy[0]][k], saved[k]) for k in copy_of)
+    steps(opt, [w, b], 3)
+    steps(loaded, copy, 3)
+    assert torch.equal(copy[0], w) and torch.equal(copy[1], b)
+    assert loaded.state[copy[0]]["step"].tolist() == [8, 3] and loaded.state[copy[1]]["step"].tolist() == [8, 8]
+
+
+def test_ensemble_adam_refuses_a_state_of_other_parameters(R):
+    opt = R.EnsembleAdam([torch.nn.Parameter(torch.zeros(2, 3))], lr=1e-2)
+    with pytest.raises(RuntimeError):  # load_checkpoint's "does not fit the run's config"
+        opt.load_state_dict(R.EnsembleAdam([torch.nn.Parameter(torch.zeros(2, 4))], lr=1e-2).state_dict())
+    with pytest.raises(ValueError):
+        opt.load_state_dict([])
 
 
 # ----------------------------------------------------------------------------- the copies stay copies
-@pytest.mark.parametrize("name", ["Parser", "usage_error", "integer", "ratio", "method_name", "did_you_mean",
-                                  "EnsembleAdam", "selection_probs", "exact_ratio", "num_updates_due",
-                                  "num_resets_due", "oldest_member", "resumed", "claim_run_dir", "read_checkpoint",
-                                  "RunLog", "keep_freed_memory"])
+@pytest.mark.parametrize("name", ["Parser", "usage_error", "number", "method_name", "did_you_mean", "EnsembleAdam",
+                                  "selection_probs", "exact_ratio", "num_updates_due", "num_resets_due",
+                                  "oldest_member", "resumed", "claim_run_dir", "read_checkpoint", "RunLog",
+                                  "fit_threads"])
 def test_the_shared_pieces_are_the_same_in_every_script(name):
     """The single-file style repeats these in each script; a fix made in one copy must reach the others."""
     import inspect
@@ -260,48 +248,41 @@ def test_the_files_a_run_owns_are_the_same_in_every_script():
 
 # ----------------------------------------------------------------------------- threads
 def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
-    """Threads(0) reads /proc/stat's busy ticks less this process's own CPU time: on 4 cores, 4 threads when the
-    others are idle, 3 beside one busy process, 1 (never 0) when all are taken; a fixed count is left alone."""
+    """fit_threads reads /proc/stat's busy ticks less this process's own CPU time: a run starts on one thread; then,
+    on 4 cores, 4 threads when the others are idle, 3 beside one busy process, 1 (never 0) when all are taken, and a
+    look under half a second changes nothing."""
     import os
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
-    monkeypatch.setattr(R.Threads, "DEFAULT", 4)  # torch's default here: the cap, whatever the last run set
+    monkeypatch.setattr(R, "CORES", 4)  # torch's default here: the cap
     monkeypatch.setattr(os, "sysconf", lambda name: 100)
-    monkeypatch.setattr(R.time, "sleep", lambda s: None)
-    set_to = []
+    set_to, ticks, own_seconds = [], [], []
     monkeypatch.setattr(R.torch, "set_num_threads", set_to.append)
-    before = torch.get_num_threads()
-    try:
-        # (a busy process squeezed to 0.4 of a core by this one's threads still costs a thread)
-        for others, own, expected in [(0.0, 1.0, 4), (0.2, 1.0, 4), (0.4, 3.0, 3), (1.0, 1.0, 3), (2.2, 0.5, 2),
-                                      (4.0, 0.0, 1)]:
-            # one second of wall time on 4 cores: 400 ticks, of which (others + own) * 100 busy
-            readings = iter([(0, 0, 0.0), (400, 400 - round((others + own) * 100), own)])
-            monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
-            R.Threads(0)
-            assert set_to[-1] == expected, (others, own)
-        readings = iter([(0, 0, 0.0), (40, 0, 0.0)])  # 0.1 s of wall time, all busy: too short a look to act on
-        monkeypatch.setattr(R.Threads, "read", staticmethod(lambda: next(readings)))
-        R.Threads(0)
-        assert set_to[-1] == 4  # torch's own count, set first, left as it was
-        R.Threads(2)
-        assert set_to[-1] == 2
-        monkeypatch.setenv("OMP_NUM_THREADS", "1")
-        assert R.Threads(0).fixed == 1 and set_to[-1] == 1
-    finally:
-        torch.set_num_threads(before)
+    monkeypatch.setattr(os, "times", lambda: (own_seconds[-1], 0.0))
 
+    class Stat:  # /proc/stat's first line: user nice system idle iowait, from ticks[0] = (total, idle, own)
+        def __init__(self, *args):
+            total, idle, own = ticks.pop(0)
+            own_seconds.append(own)
+            self.line = f"cpu {total - idle} 0 0 {idle} 0\n"
 
-@pytest.mark.parametrize("script,env", [("rde_sac", "Pendulum-v1"), ("rde_dqn", "CartPole-v1"),
-                                        ("rde_wcsac", "PendulumSpeedLimit")])
-def test_a_run_keeps_freed_memory_instead_of_faulting_it_back(script, env, tmp_path, monkeypatch):
-    """keep_freed_memory sets glibc's mmap and trim thresholds (True where it did: on Linux), and a run sets them
-    once, at its start (RunLog calls it)."""
-    import sys
-    R = load(script)
-    assert R.keep_freed_memory() is sys.platform.startswith("linux")
-    calls = []
-    monkeypatch.setattr(R, "keep_freed_memory", lambda: calls.append(1))
-    R.main(["--env", env, "--total-timesteps", "3", "--learning-starts", "2", "--hidden-size", "8", "--batch-size",
-            "2", "--eval-interval", "1000", "--no-progress-bar", "--log-dir", str(tmp_path / "run")])
-    assert calls == [1]
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            pass
+
+        def readline(self):
+            return self.line
+    monkeypatch.setattr("builtins.open", Stat)
+    ticks.append((0, 0, 0.0))
+    seen = R.fit_threads()
+    assert set_to == [1] and seen == (0, 0, 0.0)
+    # (a busy process squeezed to 0.4 of a core by this one's threads still costs a thread)
+    for others, own, expected in [(0.0, 1.0, 4), (0.2, 1.0, 4), (0.4, 3.0, 3), (1.0, 1.0, 3), (2.2, 0.5, 2),
+                                  (4.0, 0.0, 1)]:
+        # one second of wall time on 4 cores: 400 ticks, of which (others + own) * 100 busy
+        ticks.append((seen[0] + 400, seen[1] + 400 - round((others + own) * 100), seen[2] + own))
+        seen = R.fit_threads(seen)
+        assert set_to[-1] == expected, (others, own)
+    ticks.append((seen[0] + 40, seen[1], seen[2]))  # 0.1 s of wall time, all busy: too short a look to act on
+    assert R.fit_threads(seen) == seen and set_to[-1] == 1

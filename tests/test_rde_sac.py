@@ -80,7 +80,7 @@ def test_reset_clears_optimizer_state_of_member_k_only():
 
 def test_reset_member_goes_on_learning_with_the_optimizer_holding_its_tensors():
     ens, opt = trained(2)
-    held = {id(p) for o in opt.values() for group in o.param_groups for p in group["params"]}
+    held = {id(p) for o in opt.values() for p in o.params}
     assert held == {id(p) for p in [*ens.actor.parameters(), *ens.critic.parameters(), ens.log_alpha]}
     R.reset_member(ens, opt, 0)
     old = [p.detach().clone() for p in ens.actor.parameters()]
@@ -317,17 +317,21 @@ def test_prime_updates_is_one_burst_when_learning_starts_that_the_schedule_does_
 @pytest.mark.parametrize("flags, message", [
     (["--env", "no-such-task"], "unknown environment 'no-such-task'"),
     (["--env", "CartPole-v1"], "no continuous action space"),
-    (["--replay-ratio", "0"], "--replay-ratio must be > 0"),
-    (["--prime-updates", "-1"], "--prime-updates must be >= 0"),
-    (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
-    (["--num-members", "0"], "--num-members must be >= 1"),
-    (["--reset-interval", "-5"], "must be >= 0"),
-    (["--batch-size", "x"], "invalid count: 'x'"),
-    (["--seed", "-1"], "--seed must lie in [0, 2**32)"),
-    (["--seed", "1e12"], "--seed must lie in [0, 2**32)"),
-    (["--lr", "inf"], "need --lr > 0 and finite"),
-    (["--alpha-init", "inf"], "need --lr > 0 and finite"),
-    (["--beta", "nan"], "need --lr > 0 and finite"),
+    (["--replay-ratio", "0"], "argument --replay-ratio: need a finite number > 0, got '0'"),
+    (["--prime-updates", "-1"], "argument --prime-updates: need a whole number >= 0, got '-1'"),
+    (["--replay-ratio", "-1"], "argument --replay-ratio: need a finite number > 0, got '-1'"),
+    (["--num-members", "0"], "argument --num-members: need a whole number >= 1, got '0'"),
+    (["--num-members", "1.5"], "argument --num-members: need a whole number >= 1, got '1.5'"),
+    (["--reset-interval", "-5"], "argument --reset-interval: need a whole number >= 0, got '-5'"),
+    (["--batch-size", "x"], "argument --batch-size: need a whole number >= 1, got 'x'"),
+    (["--seed", "-1"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '-1'"),
+    (["--seed", "1e12"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '1e12'"),
+    (["--tau", "0"], "argument --tau: need a finite number > 0 and <= 1, got '0'"),
+    (["--gamma", "1.5"], "argument --gamma: need a finite number >= 0 and <= 1, got '1.5'"),
+    (["--lr", "inf"], "argument --lr: need a finite number > 0, got 'inf'"),
+    (["--lr", "1e999"], "argument --lr: need a finite number > 0, got '1e999'"),
+    (["--alpha-init", "inf"], "argument --alpha-init: need a finite number > 0, got 'inf'"),
+    (["--beta", "nan"], "argument --beta: need a finite number, got 'nan'"),
 ])
 def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     r = run_cli("rde_sac", *flags, cwd=tmp_path)

@@ -89,7 +89,7 @@ def test_reset_clears_optimizer_state_of_member_k_only():
 
 def test_reset_member_goes_on_learning_with_the_optimizers_holding_its_tensors():
     ens, opt = trained(2)
-    held = {id(p) for o in opt.values() for group in o.param_groups for p in group["params"]}
+    held = {id(p) for o in opt.values() for p in o.params}
     assert held == {id(p) for p in [*ens.actor.parameters(), *ens.critic.parameters(), *ens.safety.parameters(),
                                     ens.log_alpha, ens.lagrange]}
     R.reset_member(ens, opt, 0)

@@ -275,17 +275,24 @@ def test_a_training_step_reads_no_tensor_into_python(script, tmp_path):
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_the_thread_count_is_looked_at_again_at_every_progress_row(script, tmp_path, monkeypatch):
+@pytest.mark.parametrize("threads, omp", [("0", None), ("2", None), ("0", "1")])
+def test_the_thread_count_is_fitted_at_the_start_and_every_progress_row_unless_fixed(script, threads, omp, tmp_path,
+                                                                                     monkeypatch):
+    """--threads N or OMP_NUM_THREADS fix the count; else the run looks at the cores at its start (one thread) and
+    again at every progress row, each look handed the one before."""
     R = load(script)
-    fit, calls = R.Threads.fit, []
-
-    def spy(self):
-        calls.append(self)
-        return fit(self)
-    monkeypatch.setattr(R.Threads, "fit", spy)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    if omp:
+        monkeypatch.setenv("OMP_NUM_THREADS", omp)
+    fit, calls, set_to = R.fit_threads, [], []
+    monkeypatch.setattr(R, "fit_threads", lambda seen=None: calls.append(seen) or fit(seen))
+    monkeypatch.setattr(R.torch, "set_num_threads", set_to.append)
     run = str(tmp_path / "run")
-    R.main(tiny(script, "--total-timesteps", 500, "--eval-interval", 500, "--log-dir", run))
-    assert len(calls) == len(logs(run, "progress.csv")) >= 2 and len({id(c) for c in calls}) == 1
+    R.main(tiny(script, "--total-timesteps", 500, "--eval-interval", 500, "--threads", threads, "--log-dir", run))
+    rows = len(logs(run, "progress.csv"))
+    fixed = int(threads) or int(omp or 0)
+    assert rows >= 2 and len(calls) == (0 if fixed else 1 + rows) and calls[:1] == ([] if fixed else [None])
+    assert set_to[0] == (fixed or torch.get_num_threads()) and (fixed or set_to[1] == 1)
 
 
 # ----------------------------------------------------------------------------- a diverged run
@@ -333,8 +340,9 @@ def test_a_log_dir_that_cannot_be_a_folder_is_one_line(script, tmp_path):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_resume_of_a_run_without_a_checkpoint_says_why(script, tmp_path):
-    for interval, message in [(1000, "has no checkpoint yet: the first is written at the first episode end after "
-                                     "step 1000"), (0, "it was run with --checkpoint-interval 0")]:
+    for interval in [1000, 0]:
+        message = ("has no checkpoint to resume from: the first is written at the first episode end after "
+                   "--checkpoint-interval steps (0: none)")
         run = str(tmp_path / str(interval))
         load(script).main(tiny(script, "--total-timesteps", 250, "--eval-interval", 250, "--checkpoint-interval",
                                interval, "--log-dir", run))
@@ -361,7 +369,6 @@ def test_the_start_up_line_has_its_own_line_and_every_reset_prints_one(script, t
     printed = [line for line in out.splitlines() if "reset member" in line]
     assert printed == [f"step {r['global_step']}: reset member {r['member']}" for r in logs(run, "resets.csv")]
     assert len(printed) == 2
-    assert any("env steps/s after the first updates" in line for line in out.splitlines())
     assert "SPS=" not in err  # the bar's own rate is live; a stale per-episode rate is not shown
 
 
