@@ -26,17 +26,17 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 import torch.nn as nn
-from tqdm import tqdm
 from torch.optim.adam import adam  # torch.optim.Adam's functional form
+from tqdm import tqdm
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
 def arguments():
-    """Every flag with its default, Table 4's unless the help says otherwise; parse_args checks them."""
+    """Every flag with its default (Table 4's unless the help says otherwise) and, in its type, the values it takes."""
     p = Parser(prog="rde_sac.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    on_off = argparse.BooleanOptionalAction
+    on_off, count, positive = argparse.BooleanOptionalAction, number(int, 0), number(float, 0, above=True)
     g = p.add_argument_group("experiment").add_argument
     g("--env", "--env-id", dest="env", default="humanoid-run",
       help="DMC task as the paper names it (domain-task, Table 5) or a gymnasium id (Pendulum-v1)")
@@ -46,21 +46,21 @@ def arguments():
     g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
     g("--total-timesteps", type=number(int, 1), default=1_000_000, help="environment steps")
     g = p.add_argument_group("SAC (defaults: Table 4)").add_argument
-    g("--learning-starts", type=number(int, 0), default=5000, help="initial steps of uniform random actions")
+    g("--learning-starts", type=count, default=5000, help="initial steps of uniform random actions")
     g("--batch-size", type=number(int, 1), default=1024, help="minibatch size")
     g("--buffer-size", type=number(int, 1), default=1_000_000, help="replay buffer capacity")
     g("--gamma", type=number(float, 0, 1), default=0.99, help="discount factor")
-    g("--tau", type=number(float, 0, 1, above=True), default=0.005, help="target smoothing, applied every gradient step")
-    g("--lr", type=number(float, 0, above=True), default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
+    g("--tau", type=number(float, 0, 1, above=True), default=0.005, help="target smoothing, every gradient step")
+    g("--lr", type=positive, default=None, help="Adam learning rate; None: 1e-4 for humanoid-run, else 3e-4")
     g("--hidden-size", type=number(int, 1), default=1024, help="units of each of the 2 hidden layers")
-    g("--alpha-init", type=number(float, 0, above=True), default=1.0, help="initial entropy temperature")
+    g("--alpha-init", type=positive, default=1.0, help="initial entropy temperature")
     g = p.add_argument_group("RDE (defaults: Table 4)").add_argument
     g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = SAC or SR+SAC)")
-    g("--replay-ratio", type=number(float, 0, above=True), default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g("--reset-interval", type=number(int, 0), default=400_000,
+    g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=count, default=400_000,
       help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
     g("--beta", type=number(), default=50.0, help="action-select coefficient of Eq. 2")
-    g("--prime-updates", type=number(int, 0), default=0, help="not the paper's: a burst of this many extra gradient steps "
+    g("--prime-updates", type=count, default=0, help="not the paper's: a burst of this many extra gradient steps "
       "when learning starts, on the first transitions alone (Nikishin et al. 2022, Sec. 3's heavy priming), which "
       "the schedule (grad_step, resets) does not count; 0 = none")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
@@ -70,17 +70,15 @@ def arguments():
     g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
     g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
-    g("--threads", type=number(int, 0), default=0, help="torch's CPU threads; 0: as many as the cores other processes "
-      "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
+    g("--threads", type=count, default=0, help="torch's CPU threads; 0: as many as the cores other processes leave "
+      "free, looked at again at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
-    g("--checkpoint-interval", type=number(int, 0), default=100_000,
+    g("--checkpoint-interval", type=count, default=100_000,
       help="env steps between checkpoints, each written at the next episode end; 0 = none")
-    g("--checkpoint-buffer", choices=["yes", "no"], default="yes",
-      help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, which changes "
-           "the algorithm)")
-    g("--resume", metavar="RUN_DIR", default=None,
-      help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and --progress-bar "
-           "may differ)")
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="keep the replay buffer in checkpoints "
+      "('no': a resumed run refills an empty buffer, which changes the algorithm)")
+    g("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR from its checkpoint, with its "
+      "own command line (config.json's argv); only --cuda and --progress-bar may be given beside it")
     return p
 
 
@@ -209,10 +207,10 @@ class EnsembleAdam:
         return [self.state[p] for p in self.params]
 
     @torch.no_grad()
-    def load_state_dict(self, saved):
+    def load_state_dict(self, saved):  # in place, on the parameters' device: the step's views stay valid
         for p, state in zip(self.params, saved, strict=True):
             for key, value in self.state[p].items():
-                value.copy_(state[key])  # in place, on the parameters' device: the step's views stay valid
+                value.copy_(state[key])
 
 
 def make_optimizers(ens, lr):
@@ -244,14 +242,9 @@ class ReplayBuffer:
 # RDE: the schedule of Alg. 1, the selection of Eq. 2 and the reset of one member (Sec. 3).
 # Pure functions of their arguments; rde_dqn.py and rde_wcsac.py carry the same copies.
 def selection_probs(q_values, beta):
-    """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|).
-
-    Departs from the printed temperature alpha = beta / max Q, under which Q / alpha = Q * max Q / beta:
-    that scales with Q (the opposite of its stated purpose), sharpens as beta shrinks, flips sign
-    when max Q < 0 and divides by zero at beta = 0. Dividing by max|Q| (the absolute value is Eq. 3's)
-    makes p_select invariant to the scale of Q, uniform at beta = 0, sharper as beta grows,
-    order-preserving for any sign of Q, and finite for any finite Q (the logits lie in [-|beta|, |beta|]).
-    """
+    """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|). Departs from the printed
+    temperature beta / max Q, which scales with Q, flips sign when max Q < 0 and divides by zero at beta = 0
+    (docs/departures.md); over max|Q| (Eq. 3's absolute value) it is scale-free, order-preserving and finite."""
     scale = q_values.abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(q_values.dtype).tiny)
     return torch.softmax(beta * (q_values / scale), dim=-1)
 
@@ -494,34 +487,27 @@ def parse_args(argv=None):
 def resolve_env_id(name, error):
     """The gymnasium id of a DMC task named as the paper does ('cheetah-run') or of a continuous gymnasium task."""
     import gymnasium as gym
+    import shimmy  # noqa: F401  (registers dm_control/<domain>-<task>-v0)
+    dmc = [i[len("dm_control/"):-len("-v0")] for i in gym.registry if i.startswith("dm_control/")]
+    env_id = f"dm_control/{name}-v0" if name in dmc else name
+    if env_id not in gym.registry:
+        error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; the DMC tasks of Table 5 "
+              f"(e.g. cheetah-run, finger-turn_hard), any other DMC domain-task, or a gymnasium id with continuous "
+              f"actions, e.g. Pendulum-v1")
     try:
-        import shimmy  # noqa: F401  (registers dm_control/<domain>-<task>-v0)
-        dmc = [i[len("dm_control/"):-len("-v0")] for i in gym.registry
-               if i.startswith("dm_control/") and i != "dm_control/compatibility-env-v0"]
-    except ImportError:
-        dmc = []
-    if name in dmc:
-        return f"dm_control/{name}-v0"
-    if name in gym.registry:
-        try:
-            probe = gym.make(name)
-        except Exception as e:  # e.g. an optional dependency of that environment is missing
-            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-        space = probe.action_space
-        probe.close()
-        if not isinstance(space, gym.spaces.Box):
-            error(f"{name} has no continuous action space; SAC needs one")
-        return name
-    error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; the DMC tasks of Table 5 "
-          f"(e.g. cheetah-run, finger-turn_hard), any other DMC domain-task, or a gymnasium id with continuous "
-          f"actions, e.g. Pendulum-v1{'' if dmc else ' (DMC tasks need: pip install -r requirements.txt)'}")
+        with make_env(env_id) as probe:
+            continuous = isinstance(probe.action_space, gym.spaces.Box)
+    except Exception as e:  # e.g. an optional dependency of that environment is missing
+        error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+    if not continuous:
+        error(f"{name} has no continuous action space; SAC needs one")
+    return env_id
 
 
 def make_env(env_id):
     import gymnasium as gym
-    if env_id.startswith("dm_control/"):
-        import shimmy  # noqa: F401
-        logging.getLogger("absl").setLevel(logging.ERROR)  # MuJoCo's model-compiler deprecation notices
+    import shimmy  # noqa: F401  (registers dm_control/<domain>-<task>-v0)
+    logging.getLogger("absl").setLevel(logging.ERROR)  # MuJoCo's model-compiler deprecation notices
     return gym.wrappers.FlattenObservation(gym.make(env_id))  # DMC observations are dicts
 
 
@@ -598,14 +584,12 @@ def number(kind=float, low=-math.inf, high=math.inf, above=False):
         except (ValueError, ZeroDivisionError, OverflowError):
             pass
         bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
-        kind_name = "whole" if kind is int else "finite"
-        raise argparse.ArgumentTypeError(f"need a {kind_name} number {' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
+        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number "
+                                         f"{' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
     return parse
 
 
-def method_name(base, num_members, reset_interval):
-    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
-    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
+def method_name(base, num_members, reset_interval):  # Sec. 4.1's X, SR+X, RDE+X as flags; Sec. 4.3's ablation
     if num_members == 1:
         return f"SR+{base}" if reset_interval > 0 else base
     return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
@@ -644,9 +628,23 @@ def resumed(p, args, script, parse_args):
 RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
 
 
+def read_checkpoint(path, script, num_members):
+    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
+    except FileNotFoundError:
+        usage_error(f"{os.path.dirname(path)} has no checkpoint to resume from: the first is written at the first "
+                    f"episode end after --checkpoint-interval steps (0: none)")
+    except Exception as e:
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
+        usage_error(f"{path} was not written by {script}.py with --num-members {num_members}")
+    return state
+
+
 def claim_run_dir(args, device):
     """The run folder, locked until this process ends, however it ends. A new run refuses one holding another run's
-    logs unless --overwrite (which removes them), then writes config.json."""
+    logs unless --overwrite (which removes them), then writes config.json. Returns folder and lock."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -669,20 +667,6 @@ def claim_run_dir(args, device):
     return run_dir, lock
 
 
-def read_checkpoint(path, script, num_members):
-    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
-    except FileNotFoundError:
-        usage_error(f"{os.path.dirname(path)} has no checkpoint to resume from: the first is written at the first "
-                    f"episode end after --checkpoint-interval steps (0: none)")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
-        usage_error(f"{path} was not written by {script}.py with --num-members {num_members}")
-    return state
-
-
 class RunLog:
     """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, each row
     flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines above it. On --resume
@@ -695,8 +679,8 @@ class RunLog:
             usage_error("--tensorboard needs the tensorboard package: pip install tensorboard")
         self.stats, (self.run_dir, self.lock) = stats, claim_run_dir(args, device)
         paths = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}
-        for path, size in zip(paths.values(), loop.log_bytes.values()) if args.resume else []:  # all before any cut
-            if not os.path.isfile(path) or os.path.getsize(path) < size:
+        for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
+            if not os.path.isfile(path) or os.path.getsize(path) < loop.log_bytes[name]:
                 usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start the run "
                             f"again in another folder")
         self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
@@ -773,8 +757,7 @@ def fit_threads(seen=None):
     """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the look
     `seen`, less this process's own CPU time; a process keeping over a quarter of a core busy costs a thread (torch's
     one per core spins against it: 11x slower beside one, docs/speed.md). A run starts on one thread, so that runs
-    started together do not each see idle cores, and looks again at every progress row; the count never changes a
-    run's numbers. Returns this look, for the next."""
+    started together do not each see idle cores; the count never changes a run's numbers. Returns this look."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
