@@ -684,7 +684,7 @@ class RunLog:
                 usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start the run "
                             f"again in another folder")
         self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
-        self.writers = {name: csv.DictWriter(f, fieldnames=fields[name]) for name, f in self.files.items()}
+        self.writers = {name: csv.DictWriter(f, fields[name], lineterminator="\n") for name, f in self.files.items()}
         for name, f in self.files.items():
             if args.resume:
                 f.truncate(loop.log_bytes[name])  # the rows written after the checkpoint go

@@ -254,7 +254,7 @@ def test_resume_refuses_a_log_shorter_than_its_checkpoint_counts_and_leaves_the_
     for name, cut in [("progress.csv", lambda lines: []), ("evals.csv", lambda lines: lines[:2]),
                       ("resets.csv", lambda lines: lines[:-1] + [lines[-1][:-3]])]:  # emptied, rows lost, half a row
         path = os.path.join(run_dir, name)
-        whole = open(path, "rb").read()  # bytes: the CSVs end their rows in \r\n
+        whole = open(path, "rb").read()
         open(path, "wb").writelines(cut(whole.splitlines(keepends=True)))
         before = folder_digest(run_dir)
         r = run_cli(script, "--resume", run_dir, "--no-progress-bar")

@@ -227,7 +227,7 @@ def test_a_failed_run_is_reported_with_its_exit_status_and_log_tail_and_fails_th
     assert e.value.code == 1
     captured = capsys.readouterr()
     assert "FAILED, exit status 2" in captured.out
-    assert "rde_sac.py: error: argument --batch-size: invalid count: 'x'" in captured.out  # the log's tail
+    assert "rde_sac.py: error: argument --batch-size: need a whole number >= 1, got 'x'" in captured.out  # the log's tail
     assert "1 of 1 runs FAILED" in captured.err
 
 
