@@ -32,6 +32,43 @@ from tqdm import tqdm
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
+# ------------------------------------------------------------------ the command line's pieces, the same in every script
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def usage_error(message):  # bad input found after parsing (a run folder, a checkpoint): as argparse's
+    Parser(prog=os.path.basename(__file__)).error(message)
+
+
+def number(kind=float, low=-math.inf, high=math.inf, above=False):
+    """argparse type of a finite number in [low, high] (above low with `above`), written as the paper's tables write
+    it (1e6, 1_000_000) or as a fraction (a replay ratio of 1/3); a count (kind int) must be whole."""
+    def parse(text):
+        try:
+            value = Fraction(text)
+            if low <= value <= high and not (above and value == low) and (kind is float or value.denominator == 1):
+                return kind(value)
+        except (ValueError, ZeroDivisionError, OverflowError):
+            pass
+        bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
+        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number "
+                                         f"{' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
+    return parse
+
+
+def method_name(base, num_members, reset_interval):  # Sec. 4.1's X, SR+X, RDE+X as flags; Sec. 4.3's ablation
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
+def did_you_mean(name, candidates):
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
 def arguments():
     """Every flag with its default (Table 4's unless the help says otherwise) and, in its type, the values it takes."""
     p = Parser(prog="rde_sac.py", description=__doc__.split("\n\n")[0],
@@ -564,42 +601,6 @@ def save_model(path, ens, args):
 
 
 # ----------------------------------------------------------------------------- the same in every script
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def usage_error(message):  # bad input found after parsing (a run folder, a checkpoint): as argparse's
-    Parser(prog=os.path.basename(__file__)).error(message)
-
-
-def number(kind=float, low=-math.inf, high=math.inf, above=False):
-    """argparse type of a finite number in [low, high] (above low with `above`), written as the paper's tables write
-    it (1e6, 1_000_000) or as a fraction (a replay ratio of 1/3); a count (kind int) must be whole."""
-    def parse(text):
-        try:
-            value = Fraction(text)
-            if low <= value <= high and not (above and value == low) and (kind is float or value.denominator == 1):
-                return kind(value)
-        except (ValueError, ZeroDivisionError, OverflowError):
-            pass
-        bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
-        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number "
-                                         f"{' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
-    return parse
-
-
-def method_name(base, num_members, reset_interval):  # Sec. 4.1's X, SR+X, RDE+X as flags; Sec. 4.3's ablation
-    if num_members == 1:
-        return f"SR+{base}" if reset_interval > 0 else base
-    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
-
-
-def did_you_mean(name, candidates):
-    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
-
-
 def resumed(p, args, script, parse_args):
     """--resume RUN_DIR: the run's own command line (config.json's argv) parsed again, every check included, with
     --cuda and --progress-bar from today's. Refused in one line: other flags today, a run recorded without its command
@@ -754,10 +755,9 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 
 def fit_threads(seen=None):
-    """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the look
-    `seen`, less this process's own CPU time; a process keeping over a quarter of a core busy costs a thread (torch's
-    one per core spins against it: 11x slower beside one, docs/speed.md). A run starts on one thread, so that runs
-    started together do not each see idle cores; the count never changes a run's numbers. Returns this look."""
+    """torch's CPU threads, the cores that /proc/stat's busy ticks since the look `seen`, less this process's own time,
+    leave free (torch's one per core spins against a busy process: 11x slower beside one, docs/speed.md). A run starts
+    on one thread, so that runs started together do not each see idle cores. Returns this look, for the next."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
