@@ -75,8 +75,7 @@ def arguments():
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     on_off, count, positive = argparse.BooleanOptionalAction, number(int, 0), number(float, 0, above=True)
     g = p.add_argument_group("experiment").add_argument
-    g("--env", "--env-id", dest="env", default="humanoid-run",
-      help="DMC task as the paper names it (domain-task, Table 5) or a gymnasium id (Pendulum-v1)")
+    g("--env", "--env-id", dest="env", default="humanoid-run", help="DMC task (Table 5) or gymnasium id")
     g("--exp-name", default="rde_sac", help="name used in the default run folder")
     g("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of python, numpy, torch and the environment")
     g("--cuda", action=on_off, default=True, help="use CUDA if available")
@@ -94,12 +93,10 @@ def arguments():
     g = p.add_argument_group("RDE (defaults: Table 4)").add_argument
     g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = SAC or SR+SAC)")
     g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g("--reset-interval", type=count, default=400_000,
-      help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
+    g("--reset-interval", type=count, default=400_000, help="T_reset, gradient steps of one member; 0 = never")
     g("--beta", type=number(), default=50.0, help="action-select coefficient of Eq. 2")
-    g("--prime-updates", type=count, default=0, help="not the paper's: a burst of this many extra gradient steps "
-      "when learning starts, on the first transitions alone (Nikishin et al. 2022, Sec. 3's heavy priming), which "
-      "the schedule (grad_step, resets) does not count; 0 = none")
+    g("--prime-updates", type=count, default=0, help="not the paper's: a burst of extra gradient steps on the first "
+      "transitions when learning starts (Nikishin et al. 2022, Sec. 3), uncounted by the schedule; 0 = none")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
     g("--eval-interval", type=number(int, 1), default=10_000, help="environment steps between evaluations")
     g("--eval-episodes", type=number(int, 1), default=5, help="episodes per evaluation")
@@ -107,15 +104,11 @@ def arguments():
     g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
     g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
-    g("--threads", type=count, default=0, help="torch's CPU threads; 0: as many as the cores other processes leave "
-      "free, looked at again at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
+    g("--threads", type=count, default=0, help="torch's CPU threads; 0: the cores other processes leave free")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
-    g("--checkpoint-interval", type=count, default=100_000,
-      help="env steps between checkpoints, each written at the next episode end; 0 = none")
-    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="keep the replay buffer in checkpoints "
-      "('no': a resumed run refills an empty buffer, which changes the algorithm)")
-    g("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR from its checkpoint, with its "
-      "own command line (config.json's argv); only --cuda and --progress-bar may be given beside it")
+    g("--checkpoint-interval", type=count, default=100_000, help="env steps between checkpoints (at episode ends)")
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="'no': a resumed run's buffer starts empty")
+    g("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR, with the flags it was started with")
     return p
 
 
@@ -153,9 +146,6 @@ def forward_mlp(layers, x, member=None):
     return output(x, member)
 
 
-LOG_STD_MIN, LOG_STD_MAX = -5, 2
-
-
 class Ensemble(nn.Module):
     """N SAC agents: tanh-Gaussian actors, twin critics with targets, entropy temperatures."""
 
@@ -182,10 +172,9 @@ class Ensemble(nn.Module):
         self.log_alpha[k] = math.log(self.alpha_init)
 
     def act(self, obs, generator=None):
-        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A].
-        The noise comes from `generator` (default: torch's global one)."""
+        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A]."""
         mean, log_std = forward_mlp(self.actor, obs).chunk(2, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        log_std = -5 + 0.5 * (2 - -5) * (torch.tanh(log_std) + 1)  # squashed into [-5, 2], as CleanRL's SAC
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         x = mean + log_std.exp() * noise
         y = torch.tanh(x)
@@ -195,8 +184,7 @@ class Ensemble(nn.Module):
         return y * scale + bias, log_prob, torch.tanh(mean) * scale + bias
 
     def q(self, obs, action, target=False, member=None):
-        """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A] (one per member).
-        With `member`, only that member's critic scores actions [B, A]: result [2, B]."""
+        """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A]; `member`: its alone, [2, B]."""
         x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
         if x.dim() == 3:
             x = x.unsqueeze(1)  # [N, 1, B, in]: both twins see the member's own actions
@@ -220,8 +208,10 @@ class EnsembleAdam:
             p.grad = torch.zeros_like(p)
         self.state = {p: dict(step=torch.zeros(p.shape[0], device=p.device),  # float32 counts, as torch's Adam
                               exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p)) for p in self.params}
-        self.slices = [[t for p in self.params for t in get(p).unbind(0)] for get in [  # member k of parameter j
-            lambda p: p, lambda p: p.grad, *[lambda p, key=key: self.state[p][key] for key in self.state[p]]]]
+        def views(tensors):  # member k of parameter j
+            return [t for x in tensors for t in x.unbind(0)]
+        self.slices = [views(self.params), views(p.grad for p in self.params),
+                       *[views(self.state[p][key] for p in self.params) for key in ("step", "exp_avg", "exp_avg_sq")]]
 
     def zero_grad(self):
         for p in self.params:
@@ -256,8 +246,7 @@ def make_optimizers(ens, lr):
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer: one row per transition (obs, action, reward, next_obs, terminated), kept on the
-# training device, so that sampling a minibatch costs no host-device copy.
+# Replay buffer: a row per transition (obs, action, reward, next_obs, terminated), on the training device.
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, obs_dim, 1]
@@ -287,16 +276,12 @@ def selection_probs(q_values, beta):
 
 
 def exact_ratio(replay_ratio):
-    """The replay ratio as an exact fraction: 0.3333333333333333 (1/3) is 1/3, so that 3e5 env steps owe
-    exactly 1e5 gradient steps and a reset due at 6e5 falls at 600000. A Fraction is returned as it is."""
-    if isinstance(replay_ratio, Fraction):
-        return replay_ratio
+    """The replay ratio as an exact fraction (0.3333333333333333 is 1/3): 3e5 env steps owe exactly 1e5 updates."""
     return Fraction(replay_ratio).limit_denominator(10**6)
 
 
 def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1).
-    In integers (floor division), which a loop asking at every step can afford; Fraction arithmetic it cannot."""
+    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1), in integers."""
     rr = exact_ratio(replay_ratio)
     return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
 
@@ -311,14 +296,12 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
 
 
 def oldest_member(num_resets, num_members):
-    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N.
-    Before any reset every member is as old as the others; p_select is then uniform."""
+    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N."""
     return num_resets % num_members
 
 
 def reset_member(ens, optimizers, k):
-    """Alg. 1, 'Reset theta_k': member k becomes as freshly built, networks, targets, temperature and
-    optimizer state (Adam's moments and step count) included; no other member changes."""
+    """Alg. 1, 'Reset theta_k': member k as freshly built (networks, targets, temperature, Adam's state); no other."""
     ens.init_member(k)
     for opt in optimizers.values():
         opt.reset_member(k)
@@ -326,9 +309,8 @@ def reset_member(ens, optimizers, k):
 
 @torch.no_grad()
 def composite_action(ens, obs, beta, num_resets, deterministic=False, generator=None):
-    """Alg. 1: every member proposes a_t^i; the oldest member's critic scores each proposal (min of
-    its twins); one is sampled with p_select (Eq. 2), uniform before the first reset. Returns the
-    action [A] and the chosen member [1], both on the device."""
+    """Alg. 1: every member proposes a_t^i; the oldest member's critic scores each proposal (min of its twins); one is
+    sampled with p_select (Eq. 2), uniform before the first reset. Returns action [A] and member [1] on the device."""
     sampled, _, mean = ens.act(obs.unsqueeze(0), generator)
     proposals = (mean if deterministic else sampled).squeeze(1)  # [N, A]
     if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
@@ -391,9 +373,8 @@ def sac_update(ens, optimizers, batch, gamma, tau, target_entropy):
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, beta, num_resets, device, seed, global_step):
-    """The composite agent with mean actions, proposals sampled from p_select as in training. Its random
-    draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
-    evaluates never changes the training run. Returns the evaluation row."""
+    """The composite agent with mean actions, chosen with p_select as in training; its draws come from a generator of
+    its own, seeded by (seed, step), so that evaluating never changes the training run. Returns the evaluation row."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     returns = []
     for i in range(episodes):
@@ -443,8 +424,7 @@ def main(argv=None):
         reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
         while loop.global_step < args.total_timesteps:
-            loop.global_step += 1
-            t = loop.global_step
+            t = loop.global_step = loop.global_step + 1
             # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_select (Eq. 2).
             if t <= args.learning_starts:
                 action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
@@ -459,9 +439,8 @@ def main(argv=None):
             next_obs, reward, terminated, truncated, _ = env.step(action)
             rb.add(obs, action, reward, next_obs, terminated)
             obs, loop.ep_return, loop.ep_length = next_obs, loop.ep_return + float(reward), loop.ep_length + 1
-            if t == args.learning_starts + 1:  # --prime-updates (off by default): the priming burst, uncounted
-                for _ in range(args.prime_updates):
-                    sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau, target_entropy)
+            for _ in range(args.prime_updates if t == args.learning_starts + 1 else 0):  # --prime-updates, uncounted
+                sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau, target_entropy)
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
             while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
                 loop.stats_sum += sac_update(ens, optimizers, rb.sample(args.batch_size), args.gamma, args.tau,
@@ -491,8 +470,8 @@ def main(argv=None):
         sys.exit(130)
     finally:
         log.close()
-    env.close()
-    eval_env.close()
+        env.close()
+        eval_env.close()
     return log.run_dir
 
 
@@ -528,9 +507,8 @@ def resolve_env_id(name, error):
     dmc = [i[len("dm_control/"):-len("-v0")] for i in gym.registry if i.startswith("dm_control/")]
     env_id = f"dm_control/{name}-v0" if name in dmc else name
     if env_id not in gym.registry:
-        error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; the DMC tasks of Table 5 "
-              f"(e.g. cheetah-run, finger-turn_hard), any other DMC domain-task, or a gymnasium id with continuous "
-              f"actions, e.g. Pendulum-v1")
+        error(f"unknown environment '{name}'{did_you_mean(name, [*dmc, *gym.registry])}; a DMC domain-task (Table 5: "
+              f"cheetah-run, finger-turn_hard, ...) or a gymnasium id with continuous actions, e.g. Pendulum-v1")
     try:
         with make_env(env_id) as probe:
             continuous = isinstance(probe.action_space, gym.spaces.Box)
@@ -549,14 +527,13 @@ def make_env(env_id):
 
 
 def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    """An episode's environment seed from (run seed, 0 training / 1 evaluation, index...): a resumed run meets the
+    uninterrupted run's episodes."""
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
 def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
-    """The whole run state, written to a temporary file and renamed: the previous checkpoint stays whole until
-    this one is."""
+    """The whole run state, written to a temporary file and renamed: the previous one stays whole until this is."""
     state = {"script": "rde_sac", "num_members": ens.num_members, "ensemble": ens.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
@@ -571,8 +548,7 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
 
 
 def load_checkpoint(path, ens, optimizers, rb, fresh):
-    """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
-    if the file is missing, truncated, corrupt, or from another script or ensemble size."""
+    """Restore a checkpoint into freshly built objects; returns the loop state, or exits with one line."""
     state = read_checkpoint(path, "rde_sac", ens.num_members)
     if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
         usage_error(f"{path} was written by another version of rde_sac.py (its loop state differs); resume it "

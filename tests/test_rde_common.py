@@ -286,3 +286,30 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
         assert set_to[-1] == expected, (others, own)
     ticks.append((seen[0] + 40, seen[1], seen[2]))  # 0.1 s of wall time, all busy: too short a look to act on
     assert R.fit_threads(seen) == seen and set_to[-1] == 1
+
+
+# ----------------------------------------------------------------------------- the shape of the files (STYLE.md)
+LINE_TARGETS = {"rde_sac": 750, "rde_dqn": 900, "rde_wcsac": 900}
+END_BANNER = "# ----------------------------------------------------------------------------- the same in every script\n"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_each_script_reads_as_a_tutorial_within_its_length_target(script):
+    """STYLE.md's layout: within its length target, the networks before line 130 and the RDE section before line 350,
+    no line over 120 columns, plain public torch (no private torch names, no ctypes), and the shared block at the
+    end within 170 lines and the same in every script."""
+    import os
+    import re
+    from conftest import ROOT
+    text = open(os.path.join(ROOT, f"{script}.py")).read()
+    lines = text.splitlines()
+    assert len(lines) <= LINE_TARGETS[script]
+    assert max(map(len, lines)) <= 120
+    first = {name: next(i for i, line in enumerate(lines, start=1) if re.match(pattern, line))
+             for name, pattern in [("networks", r"class Ensemble"), ("rde", r"# RDE")]}
+    assert first["networks"] < 130 and first["rde"] < 350, first
+    assert not re.search(r"torch\._|\bctypes\b|mallopt", text)
+    def end_block(text):
+        return text[text.index(END_BANNER):text.index('if __name__ == "__main__":')]
+    assert len(end_block(text).splitlines()) <= 170
+    assert end_block(text) == end_block(open(os.path.join(ROOT, "rde_sac.py")).read())

@@ -134,7 +134,7 @@ def test_tanh_gaussian_log_prob_matches_torch_distributions():
     torch.manual_seed(5)
     action, log_prob, _ = ens.act(obs)
     mean, log_std = R.forward_mlp(ens.actor, obs).chunk(2, -1)
-    log_std = R.LOG_STD_MIN + 0.5 * (R.LOG_STD_MAX - R.LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+    log_std = -5 + 0.5 * (2 - -5) * (torch.tanh(log_std) + 1)  # the actor's log-std bounds, [-5, 2]
     torch.manual_seed(5)
     x = mean + log_std.exp() * torch.randn_like(mean)
     dist = torch.distributions.TransformedDistribution(
