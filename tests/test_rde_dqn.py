@@ -100,7 +100,7 @@ def test_other_members_are_untouched_by_a_reset():
 @pytest.mark.parametrize("optimizer", ["adam", "rmsprop"])
 def test_reset_clears_the_optimizer_state_of_the_reset_layers_of_member_k_only(optimizer):
     ens, opt = trained(3, optimizer=optimizer)
-    assert [group["params"] for group in opt.param_groups] == [list(ens.q.parameters())]  # one optimizer, one pass
+    assert opt.params == list(ens.q.parameters())  # one optimizer, one pass
     before = {id(p): {key: v.clone() for key, v in opt.state[p].items()} for p in opt.state}
     R.reset_member(ens, opt, 1, depth=2)
     for i, layer in enumerate(ens.q.layers):
@@ -121,7 +121,7 @@ def test_reset_layers_go_on_learning_with_a_fresh_optimizer_step(optimizer, firs
     reset layers is a fresh optimizer's (Adam moves every weight by lr, RMSprop by lr / sqrt(1 - alpha)),
     while the layers kept have optimizer history and move differently."""
     ens, opt = trained(2, optimizer=optimizer, lr=1e-3)
-    held = {id(p) for group in opt.param_groups for p in group["params"]}
+    held = {id(p) for p in opt.params}
     assert held == {id(p) for p in ens.q.parameters()}
     R.reset_member(ens, opt, 0, depth=2)
     old = [p.detach().clone() for p in ens.q.parameters()]
@@ -176,25 +176,65 @@ def test_ensemble_rmsprop_reset_member_is_a_fresh_rmsprop_for_that_member_only()
     assert not torch.allclose((w[0] - old[0]).abs(), torch.full((6,), 0.1), rtol=1e-2)
 
 
-def test_gradient_clipping_is_torchs_clip_grad_norm_per_member():
+def test_ensemble_rmsprop_loaded_goes_on_as_the_optimizer_it_was_saved_from_and_refuses_other_parameters():
+    """As EnsembleAdam's (test_rde_common): the state is copied into the optimizer's own tensors, and the next
+    steps are the uninterrupted optimizer's, bit for bit; a state of other parameters is refused."""
+    torch.manual_seed(0)
+    w, b = torch.nn.Parameter(torch.randn(2, 3, 4)), torch.nn.Parameter(torch.randn(2, 4))
+    copy = [torch.nn.Parameter(x.detach().clone()) for x in (w, b)]
+    opt, loaded = R.EnsembleRMSprop([w, b], lr=1e-2), R.EnsembleRMSprop(copy, lr=1e-2)
+    held = [loaded.state[p]["square_avg"] for p in copy]
+
+    def steps(o, params, n):
+        for _ in range(n):
+            o.zero_grad()
+            (params[0].sin().sum() + (params[1] ** 2).sum()).backward()
+            o.step()
+    steps(opt, [w, b], 5)
+    opt.reset_member(1, [w])
+    with torch.no_grad():
+        for x, y in zip(copy, (w, b)):
+            x.copy_(y)
+    loaded.load_state_dict(opt.state_dict())
+    assert all(loaded.state[p]["square_avg"] is h for p, h in zip(copy, held))  # copied into, not replaced
+    assert torch.equal(held[0], opt.state[w]["square_avg"]) and (held[0][1] == 0).all()
+    steps(opt, [w, b], 3)
+    steps(loaded, copy, 3)
+    assert torch.equal(copy[0], w) and torch.equal(copy[1], b)
+    with pytest.raises(RuntimeError):  # load_checkpoint's "does not fit the run's config"
+        loaded.load_state_dict(R.EnsembleRMSprop([torch.nn.Parameter(torch.zeros(2, 5)) for _ in copy], lr=1e-2).state_dict())
+    with pytest.raises(ValueError):
+        loaded.load_state_dict([])
+
+
+@pytest.mark.parametrize("ours, torchs", [("EnsembleAdam", torch.optim.Adam), ("EnsembleRMSprop", torch.optim.RMSprop)])
+def test_gradient_clipping_is_torchs_clip_grad_norm_per_member_in_the_gradients_the_step_takes(ours, torchs):
+    """Each member's gradients equal torch's clip_grad_norm_ of that member alone, clipped in place in the
+    optimizer's own gradient tensors: its next step is torch's optimizer's on the clipped gradients."""
     torch.manual_seed(0)
     params = [torch.randn(3, 4, 5, requires_grad=True), torch.randn(3, 1, 5, requires_grad=True)]
-    optimizer = R.EnsembleAdam(params, lr=1e-3)  # the clipping works on its gradient blocks
+    optimizer = getattr(R, ours)(params, lr=1e-3)
+    kept = [p.grad for p in params]
     for p in params:
         p.grad.copy_(torch.randn_like(p) * torch.tensor([0.01, 5.0, 50.0]).view(3, 1, 1))  # member 0 under the cap
-    expected = []
+    refs = []
     for k in range(3):
         ref = [p[k].detach().clone().requires_grad_(True) for p in params]
         for r, p in zip(ref, params):
             r.grad = p.grad[k].clone()
         torch.nn.utils.clip_grad_norm_(ref, 10.0)
-        expected.append([r.grad for r in ref])
-    R.clip_grad_norm_per_member(optimizer, 10.0)
+        refs.append(ref)
+    R.clip_grad_norm_per_member(optimizer.params, 10.0)
+    assert all(p.grad is g for p, g in zip(params, kept))  # in place
     for k in range(3):
-        for p, e in zip(params, expected[k]):
-            assert torch.allclose(p.grad[k], e, rtol=1e-6)
+        for p, r in zip(params, refs[k]):
+            assert torch.allclose(p.grad[k], r.grad, rtol=1e-6)
     assert math.isclose(torch.cat([p.grad[2].flatten() for p in params]).norm().item(), 10.0, rel_tol=1e-5)
-    assert torch.equal(optimizer.flat["grad"], torch.cat([p.grad.flatten() for p in params]))  # clipped in place
+    optimizer.step()
+    for k in range(3):
+        torchs(refs[k], lr=1e-3).step()
+        for p, r in zip(params, refs[k]):
+            assert torch.allclose(p[k], r, rtol=1e-6, atol=1e-9), (ours, k)
 
 
 def test_dqn_update_clips_each_members_gradient_before_its_step():
@@ -203,7 +243,7 @@ def test_dqn_update_clips_each_members_gradient_before_its_step():
     ens = tiny(2)
     optimizer = R.make_optimizer(ens, "adam", 1e-3)
     R.dqn_update(ens, optimizer, batch(), 0.99, 1e-4)
-    norms = torch.stack([g.flatten(1).norm(dim=1) for g in optimizer.grads]).norm(dim=0)
+    norms = torch.stack([p.grad.flatten(1).norm(dim=1) for p in optimizer.params]).norm(dim=0)
     assert torch.allclose(norms, torch.full((2,), 1e-4), rtol=1e-3), norms
 
 
@@ -668,16 +708,31 @@ def test_atari_run_stopped_and_resumed_at_whole_game_ends_writes_the_uninterrupt
 @pytest.mark.parametrize("flags, message", [
     (["--env", "no-such-game"], "unknown environment 'no-such-game'"),
     (["--env", "Pendulum-v1"], "no discrete action space"),
-    (["--replay-ratio", "0"], "--replay-ratio must be > 0"),
-    (["--replay-ratio", "-1"], "--replay-ratio must be > 0"),
-    (["--num-members", "0"], "--num-members must be >= 1"),
-    (["--reset-depth", "x"], "--reset-depth must be a number of layers (1-5) or 'all', got 'x'"),
-    (["--reset-depth", "6"], "--reset-depth must be a number of layers (1-5) or 'all', got '6'"),
-    (["--reset-depth", "-1"], "--reset-depth must be a number of layers (1-5) or 'all', got '-1'"),
-    (["--seed", "-1"], "--seed must lie in [0, 2**32)"),
-    (["--lr", "inf"], "finite --lr > 0"),
-    (["--beta", "nan"], "finite --lr > 0"),
-    (["--threads", "-1"], "--threads must be >= 0"),
+    (["--replay-ratio", "0"], "argument --replay-ratio: need a finite number > 0, got '0'"),
+    (["--replay-ratio", "-1"], "argument --replay-ratio: need a finite number > 0, got '-1'"),
+    (["--num-members", "0"], "argument --num-members: need a whole number >= 1, got '0'"),
+    (["--num-members", "1.5"], "argument --num-members: need a whole number >= 1, got '1.5'"),
+    (["--batch-size", "x"], "argument --batch-size: need a whole number >= 1, got 'x'"),
+    (["--target-update-interval", "0"], "argument --target-update-interval: need a whole number >= 1, got '0'"),
+    (["--exploration-steps", "0"], "argument --exploration-steps: need a whole number >= 1, got '0'"),
+    (["--reset-interval", "-5"], "argument --reset-interval: need a whole number >= 0, got '-5'"),
+    (["--learning-starts", "-1"], "argument --learning-starts: need a whole number >= 0, got '-1'"),
+    (["--checkpoint-interval", "-1"], "argument --checkpoint-interval: need a whole number >= 0, got '-1'"),
+    (["--reset-depth", "x"], "argument --reset-depth: invalid choice: 'x' (choose from 1, 2, 3, 4, 5, 'all')"),
+    (["--reset-depth", "6"], "argument --reset-depth: invalid choice: 6 (choose from 1, 2, 3, 4, 5, 'all')"),
+    (["--reset-depth", "-1"], "argument --reset-depth: invalid choice: '-1' (choose from 1, 2, 3, 4, 5, 'all')"),
+    (["--seed", "-1"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '-1'"),
+    (["--seed", "1e12"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '1e12'"),
+    (["--gamma", "1.5"], "argument --gamma: need a finite number >= 0 and <= 1, got '1.5'"),
+    (["--tau", "0"], "argument --tau: need a finite number > 0 and <= 1, got '0'"),
+    (["--max-grad-norm", "0"], "argument --max-grad-norm: need a finite number > 0, got '0'"),
+    (["--lr", "inf"], "argument --lr: need a finite number > 0, got 'inf'"),
+    (["--reward-scale", "nan"], "argument --reward-scale: need a finite number > 0, got 'nan'"),
+    (["--beta", "nan"], "argument --beta: need a finite number, got 'nan'"),
+    (["--start-e", "1.5"], "argument --start-e: need a finite number >= 0 and <= 1, got '1.5'"),
+    (["--end-e", "-0.1"], "argument --end-e: need a finite number >= 0 and <= 1, got '-0.1'"),
+    (["--eval-epsilon", "2"], "argument --eval-epsilon: need a finite number >= 0 and <= 1, got '2'"),
+    (["--threads", "-1"], "argument --threads: need a whole number >= 0, got '-1'"),
 ])
 def test_bad_input_exits_with_one_line(tmp_path, flags, message):
     r = run_cli("rde_dqn", *flags, cwd=tmp_path)
