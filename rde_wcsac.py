@@ -68,16 +68,11 @@ def arguments():
     g("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
     g("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
     g("--lambda-init", type=float, default=math.log(2),
-      help="initial Lagrange multiplier (WCSAC's code: softplus(0) = ln 2); > 0 with --multiplier softplus")
+      help="initial Lagrange multiplier lambda = softplus(raw) > 0 (WCSAC's code: softplus(0) = ln 2)")
     g("--lambda-lr", type=float, default=None,
       help="Adam learning rate of the multiplier; None: 50 x --lr (WCSAC's command line: lr * lr_s, lr_s 50)")
     g("--damping", type=float, default=10.0, help="the actor's penalty is (lambda - damping * mean(d - CVaR)) * "
       "CVaR (WCSAC's command line: damp_s 10)")
-    g("--multiplier", choices=["softplus", "projected"], default="softplus",
-      help="lambda = softplus(raw), as WCSAC's code trains it, or projected dual ascent on lambda >= 0 (ours)")
-    g("--cost-head", choices=["linear", "softplus"], default="linear",
-      help="the safety critic's mean Q_c: linear, as WCSAC's, or softplus(.) >= 0 (ours: a fix for the critic's "
-           "underestimation, docs/safe)")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
     g("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
     g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
@@ -157,14 +152,13 @@ def cvar_weight(risk_level):
 class Ensemble(nn.Module):
     """N WCSAC agents: tanh-Gaussian actors, twin reward critics with targets, safety critics (WCSAC's two nets,
     the mean Q_c and the variance V_c of the discounted cost, stacked as the twins are) with targets, entropy
-    temperatures and Lagrange multipliers."""
+    temperatures and Lagrange multipliers lambda = softplus(raw), the raw value trained, as in WCSAC's code."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
-                 risk_level, softplus=True, cost_head="linear"):
+                 risk_level):
         super().__init__()
-        self.num_members, self.alpha_init, self.softplus = num_members, alpha_init, softplus
-        self.nonnegative_cost = cost_head == "softplus"  # --cost-head
-        self.lambda_init = math.log(math.expm1(lambda_init)) if softplus else lambda_init  # the raw value
+        self.num_members, self.alpha_init = num_members, alpha_init
+        self.lambda_init = math.log(math.expm1(lambda_init))  # the raw value
         self.cvar_weight = cvar_weight(risk_level)
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
         self.critic = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])  # twins: dim 1
@@ -174,7 +168,7 @@ class Ensemble(nn.Module):
         self.critic_target.requires_grad_(False)
         self.safety_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.empty(num_members))
-        self.lagrange = nn.Parameter(torch.empty(num_members))  # raw: lambda = multiplier() >= 0
+        self.lagrange = nn.Parameter(torch.empty(num_members))  # raw: lambda = softplus(raw)
         self.register_buffer("action_scale", torch.as_tensor((action_high - action_low) / 2, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((action_high + action_low) / 2, dtype=torch.float32))
         for k in range(num_members):
@@ -191,8 +185,8 @@ class Ensemble(nn.Module):
         self.lagrange[k] = self.lambda_init
 
     def multiplier(self):
-        """The Lagrange multipliers lambda [N]: softplus(raw) (WCSAC's code) or raw itself (kept >= 0 by projection)."""
-        return F.softplus(self.lagrange) if self.softplus else self.lagrange
+        """The Lagrange multipliers lambda [N] = softplus(raw)."""
+        return F.softplus(self.lagrange)
 
     def target_pairs(self):
         return zip([*self.critic_target.parameters(), *self.safety_target.parameters()],
@@ -226,8 +220,6 @@ class Ensemble(nn.Module):
         """Mean Q_c and variance V_c of the discounted cost, each [N, B] ([B] with `member`), as `q`."""
         out = forward_mlp(self.safety_target if target else self.safety, self.pairs(obs, action), member)
         mean, var = out.squeeze(-1).unbind(-2)
-        if self.nonnegative_cost:  # ours (--cost-head softplus): a sum of costs >= 0 cannot be negative
-            mean = F.softplus(mean)
         # WCSAC clamps softplus(.) to [1e-8, 1e8]; adding the floor instead keeps the gradient alive below it.
         return mean, (F.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
 
@@ -487,16 +479,11 @@ def lambda_loss(ens, cvar, budget):
 
 
 def multiplier_step(ens, optimizer, cvar, budget):
-    """One step of the multipliers: Adam on lambda_loss, through softplus as WCSAC's code does, or (--multiplier
-    projected, ours) on lambda itself, then projected onto lambda >= 0 (projected dual ascent, e.g. Stooke et al.,
-    ICML 2020). Under budget softplus's raw drifts without bound (-24 after 2e5 steps at 1e-3) and lambda then
-    needs ~4e5 steps over budget to come back (benchmarks/multiplier.py); projected, lambda rests at 0."""
+    """One Adam step of the multipliers on lambda_loss, through softplus as in WCSAC's code (under budget raw drifts
+    down without bound, and lambda then takes long to come back: docs/departures.md)."""
     optimizer.zero_grad(set_to_none=True)
     lambda_loss(ens, cvar, budget).sum().backward()
     optimizer.step()
-    if not ens.softplus:
-        with torch.no_grad():
-            ens.lagrange.clamp_(min=0.0)
 
 
 STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
@@ -571,8 +558,7 @@ def main(argv=None):
     args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init, args.lambda_init, args.risk_level, args.multiplier == "softplus",
-                   args.cost_head).to(device)
+                   args.alpha_init, args.lambda_init, args.risk_level).to(device)
     optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
@@ -685,10 +671,8 @@ def parse_args(argv=None):
         p.error(f"--lr and --lambda-lr must be > 0 (finite, as --beta), got {args.lr}, {args.lambda_lr}, {args.beta}")
     if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
         p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
-    if not (0 <= args.cost_limit < math.inf and 0 <= args.lambda_init < math.inf and math.isfinite(args.damping)):
-        p.error("need finite --cost-limit >= 0, --lambda-init >= 0 and --damping")
-    if args.multiplier == "softplus" and not args.lambda_init > 0:
-        p.error("--multiplier softplus needs --lambda-init > 0 (softplus never reaches 0)")
+    if not (0 <= args.cost_limit < math.inf and 0 < args.lambda_init < math.inf and math.isfinite(args.damping)):
+        p.error("need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and --damping")
     if args.threads < 0:
         p.error(f"--threads must be >= 0, got {args.threads}")
     if not 0 <= args.seed < 2**32:

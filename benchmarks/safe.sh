@@ -2,8 +2,8 @@
 # The safe part of the mini-reproduction (Sec. 5, Fig. 6): WCSAC, SR+WCSAC and RDE+WCSAC on Safety Gym's
 # PointGoal1 (Safety-Gymnasium's SafetyPointGoal1-v0, on the safety stack: bash setup_safety.sh), 3 seeds, at
 # RR 1, with resets far more frequent than Table 9's and smaller networks: once as WCSAC's code runs it (part
-# mini, about 55 minutes on 2 CPU cores: 3264 s on 2026-12-14 with the multiplier of that day), once with our
-# fix for the cost critic (part fix, as long), and one 200k-step run each of WCSAC and RDE+WCSAC (part long,
+# mini, about 55 minutes on 2 CPU cores: 3264 s on 2026-12-14 with the multiplier of that day), and one 200k-step
+# run each of WCSAC and RDE+WCSAC (part long,
 # about 40 and 65 minutes on one core). Then report.py (on the main stack, which has matplotlib) writes docs/safe/:
 # test return, test cost with the cost limit, cumulative training cost with the limit's allowance, the critic's
 # error beside lambda, resets marked (Fig. 6's rows); docs/safe/long/ for the long runs.
@@ -30,10 +30,10 @@ RESET=20000
 FLAGS=(--total-timesteps 60000 --hidden-size 64 --batch-size 128 --eval-interval 5000 --eval-episodes 3)
 # Parts: mini   the three methods, 3 seeds, as WCSAC's code runs them (the defaults: softplus multiplier at 50 x lr,
 #               damping 10, the linear cost head), under $ROOT/authors;
-#        fix    the same with our fix for the cost critic's underestimation (--cost-head softplus), under $ROOT/fix;
 #        long   WCSAC and RDE+WCSAC, one seed, 200k steps, the defaults, T_reset 100000 (RDE resets every 50k),
 #               under $ROOT/long: does the episode cost approach the limit with time?
-PARTS=${PARTS:-mini fix long}
+# (The part fix, --cost-head softplus, went with that flag on 2026-12-19: it raised the cost, docs/reproduce.md.)
+PARTS=${PARTS:-mini long}
 start=$(date +%s)
 status=0
 sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
@@ -44,7 +44,6 @@ sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
     --reset-interval "$reset" --python "$SAFETY_PYTHON" --run --workers "$WORKERS" -- "$@" || status=1
 }
 [[ " $PARTS " == *" mini "* ]] && sweep "$ROOT/authors" "$RESET" "$SEEDS" "X SR+X RDE+X" "${FLAGS[@]}"
-[[ " $PARTS " == *" fix "* ]] && sweep "$ROOT/fix" "$RESET" "$SEEDS" "X SR+X RDE+X" "${FLAGS[@]}" --cost-head softplus
 [[ " $PARTS " == *" long "* ]] && sweep "$ROOT/long" 100000 1 "X RDE+X" "${FLAGS[@]}" --total-timesteps 200000 \
   --eval-interval 10000
 echo "safe.sh: runs took $(( $(date +%s) - start )) s" >&2
@@ -69,10 +68,6 @@ for path in sorted(glob.glob(os.path.join(root, "*", "**", "progress.csv"), recu
         w.writeheader()
         w.writerows(rows)
 PY
-roots=()
-for part in authors fix; do [ -d "$ROOT/$part" ] && roots+=("$ROOT/$part"); done
-# both heads: split by cost_head (then the IQM's base, WCSAC, carries the label too: raw returns)
-split=(); [ ${#roots[@]} -gt 1 ] && split=(--label-by cost_head --normalise raw)
-"$PYTHON" report.py "${roots[@]}" "${split[@]}" --out "$OUT" --window 5000 || status=1
+[ -d "$ROOT/authors" ] && { "$PYTHON" report.py "$ROOT/authors" --out "$OUT" --window 5000 || status=1; }
 [ -d "$ROOT/long" ] && { "$PYTHON" report.py "$ROOT/long" --out "$OUT/long" --window 10000 || status=1; }
 exit $status

@@ -17,11 +17,10 @@ R = load("rde_wcsac")
 OBS, ACT = 3, 2
 
 
-def tiny(N, hidden=8, seed=0, risk_level=0.5, softplus=False):
-    """softplus=False: `lagrange` is lambda itself (--multiplier projected), which most tests below read directly."""
+def tiny(N, hidden=8, seed=0, risk_level=0.5):
     torch.manual_seed(seed)
     return R.Ensemble(N, OBS, ACT, hidden, np.full(ACT, -2.0), np.full(ACT, 2.0), alpha_init=1.0, lambda_init=0.7,
-                      risk_level=risk_level, softplus=softplus)
+                      risk_level=risk_level)
 
 
 def batch(B=16, seed=1):
@@ -55,7 +54,7 @@ def test_reset_leaves_member_k_exactly_as_freshly_built_and_no_other_member_chan
     torch.manual_seed(1234)
     R.reset_member(ens, opt, k)
     torch.manual_seed(1234)
-    fresh = member_tensors(R.Ensemble(1, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5, False), 0)
+    fresh = member_tensors(R.Ensemble(1, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5), 0)
     after = member_tensors(ens, k)
     assert after.keys() == fresh.keys()
     assert {"lagrange", "log_alpha"} <= set(fresh) and any(n.startswith("safety_target.") for n in fresh)
@@ -69,7 +68,7 @@ def test_reset_leaves_member_k_exactly_as_freshly_built_and_no_other_member_chan
     for target, source in ens.target_pairs():
         assert torch.equal(target[k], source[k])
     assert math.isclose(ens.log_alpha[k].exp().item(), 1.0)
-    assert math.isclose(ens.lagrange[k].item(), 0.7, rel_tol=1e-6)
+    assert math.isclose(ens.multiplier()[k].item(), 0.7, rel_tol=1e-6)
 
 
 def test_reset_clears_optimizer_state_of_member_k_only():
@@ -218,7 +217,7 @@ def test_losses_are_per_member_and_match_an_elementwise_computation():
     lam_loss = R.lambda_loss(ens, cvar, 0.5)
     for k in range(2):
         alpha = ens.log_alpha[k].exp().item()
-        lam = ens.lagrange[k].item()
+        lam = ens.multiplier()[k].item()
         expected = sum(alpha * logp[k, j] - min(q_pi[k, 0, j], q_pi[k, 1, j])
                        + lam * (qc_pi[k, j] + w * vc_pi[k, j].sqrt()) for j in range(B)) / B
         assert torch.allclose(actor_loss[k], expected, rtol=1e-5)
@@ -234,36 +233,11 @@ def test_lambda_grows_over_budget_and_shrinks_under_it(budget, grows):
     opt = R.make_optimizers(ens, 1e-3, 1e-2)
     b = batch()
     b = (*b[:3], torch.ones(16), *b[4:])  # a cost in every step; the CVaR at init is about w * sqrt(softplus(0)) > 0
-    start = ens.lagrange.detach().clone()
+    start = ens.multiplier().detach().clone()
     for i in range(3):
         R.wcsac_update(ens, opt, b, 0.99, 0.005, -float(ACT), budget)
-    lam = ens.lagrange.detach()
+    lam = ens.multiplier().detach()
     assert ((lam > start) if grows else (lam < start)).all() and (lam >= 0).all()
-
-
-def steps_until_lambda_reacts(steps_under_budget, budget=2.5, lr=1e-3):
-    """lambda after a stretch with the CVaR at 0 (far under the budget d), then the number of multiplier steps
-    with the CVaR at d + 1 until lambda exceeds 0.05: Adam on lambda (d - CVaR), as in every update."""
-    ens = tiny(1)
-    opt = R.make_optimizers(ens, lr, lr)["lambda"]
-    for _ in range(steps_under_budget):
-        R.multiplier_step(ens, opt, torch.zeros(1, 8), budget)
-    rested = ens.lagrange.item()
-    for t in range(1, 100_000):
-        R.multiplier_step(ens, opt, torch.full((1, 8), budget + 1.0), budget)
-        if ens.lagrange.item() > 0.05:
-            return rested, t
-    return rested, math.inf
-
-
-def test_lambda_rests_at_zero_under_budget_and_reacts_in_bounded_steps_once_over_it():
-    """The multiplier is projected onto lambda >= 0 after each Adam step: a long stretch under budget leaves it
-    at 0, not at a value it takes ~4e5 steps (benchmarks/multiplier.py) to climb back from (softplus(raw) with
-    raw drifting down), and its reaction once the CVaR exceeds d does not grow with the length of that stretch."""
-    short, long_ = steps_until_lambda_reacts(1_000), steps_until_lambda_reacts(20_000)
-    assert short[0] == long_[0] == 0.0
-    assert short[1] <= 200 and long_[1] <= 200, (short, long_)
-    assert abs(long_[1] - short[1]) <= 20, (short, long_)
 
 
 def test_each_batched_member_is_a_separate_linear_stack():
@@ -305,7 +279,7 @@ def test_actor_pays_for_cvar_and_members_learn_independently():
     def actor_grad(lam):
         ens.zero_grad()
         with torch.no_grad():
-            ens.lagrange.fill_(lam)
+            ens.lagrange.fill_(math.log(math.expm1(lam)))  # raw: lambda = softplus(raw) = lam
         torch.manual_seed(0)
         R.actor_alpha_loss(ens, batch()[0], -float(ACT))[0].sum().backward()
         return torch.cat([p.grad.flatten() for p in ens.actor.parameters()])
@@ -493,10 +467,9 @@ def test_the_papers_task_is_the_default_and_the_defaults_are_table_9s(without_sa
         R.parse_args([])  # the default task, SafetyPointGoal1-v0, needs the safety stack
     assert "SafetyPointGoal1-v0 is a Safety-Gymnasium task" in capsys.readouterr().err
     args = vars(R.parse_args(["--env", "PendulumSpeedLimit"]))
-    # Table 9's, and where it is silent WCSAC's command line: the multiplier at lr * lr_s (50), damp_s 10, softplus
-    table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=5e-2, damping=10.0, multiplier="softplus",
-                   batch_size=256, learning_starts=500,
-                   hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0, buffer_size=1_000_000, tau=0.005,
+    # Table 9's, and where it is silent WCSAC's command line: the multiplier at lr * lr_s (50), damp_s 10
+    table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=5e-2, damping=10.0, batch_size=256,
+                   learning_starts=500, hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0, buffer_size=1_000_000, tau=0.005,
                    cost_limit=25.0, risk_level=0.5, num_members=2, reset_interval=400_000, beta=50.0, gamma=0.99,
                    eval_interval=20_000)
     assert {k: args[k] for k in table_9} == table_9
@@ -653,12 +626,12 @@ def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_ep
     (["--kappa", "1.2"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and 1.2"),
     (["--kappa", "-0.1"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and -0.1"),
     (["--cost-limit", "-1"], "--cost-limit >= 0"),
-    (["--lambda-init", "-1"], "--lambda-init >= 0"),
+    (["--lambda-init", "-1"], "--lambda-init > 0"),
     (["--lambda-lr", "0"], "--lambda-lr must be > 0"),
-    (["--cost-limit", "inf"], "need finite --cost-limit >= 0, --lambda-init >= 0 and --damping"),
-    (["--lambda-init", "inf"], "need finite --cost-limit >= 0, --lambda-init >= 0 and --damping"),
-    (["--damping", "nan"], "need finite --cost-limit >= 0, --lambda-init >= 0 and --damping"),
-    (["--lambda-init", "0"], "--multiplier softplus needs --lambda-init > 0"),
+    (["--cost-limit", "inf"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
+    (["--lambda-init", "inf"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
+    (["--damping", "nan"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
+    (["--lambda-init", "0"], "--lambda-init > 0 (softplus never reaches 0)"),
     (["--lr", "inf"], "--lr and --lambda-lr must be > 0"),
     (["--beta", "nan"], "--lr and --lambda-lr must be > 0 (finite, as --beta)"),
     (["--seed", "-1"], "--seed must lie in [0, 2**32)"),
@@ -687,11 +660,10 @@ def test_bad_input_from_the_command_line_is_one_line_and_writes_nothing(tmp_path
 def test_the_multiplier_is_softplus_of_raw_stepped_by_adam_at_fifty_times_lr():
     """WCSAC's command line: lambda = softplus(raw), Adam at lr * lr_s (lr_s 50). A first Adam step moves raw by
     exactly its learning rate: up while the buffer's CVaR is over budget, down while under; lambda follows."""
-    ens = tiny(2, softplus=True)
+    ens = tiny(2)
     assert torch.allclose(ens.multiplier(), torch.full((2,), 0.7)) and ens.lagrange.requires_grad
     args = R.parse_args(["--env", "PendulumSpeedLimit"])
-    assert (args.multiplier, args.lambda_lr, args.damping) == ("softplus", 50 * args.lr, 10.0) == ("softplus", 5e-2,
-                                                                                                   10.0)
+    assert (args.lambda_lr, args.damping) == (50 * args.lr, 10.0) == (5e-2, 10.0)
     opt = R.make_optimizers(ens, 1e-3, args.lambda_lr)["lambda"]
     raw = ens.lagrange.detach().clone()
     R.multiplier_step(ens, opt, torch.tensor([[3.0] * 8, [1.0] * 8]), 2.0)  # member 0 over budget d = 2, 1 under
@@ -702,7 +674,7 @@ def test_the_multiplier_is_softplus_of_raw_stepped_by_adam_at_fifty_times_lr():
 def test_the_damping_term_weakens_the_penalty_under_budget_and_strengthens_it_over(monkeypatch):
     """WCSAC's actor penalty is (lambda - damp) * CVaR(s, pi(s)), damp = damp_s * mean(d - CVaR(s, a)) on the
     buffer's (s, a): by hand for given damp, and wcsac_update hands actor_alpha_loss exactly that damp."""
-    ens = tiny(2, softplus=True)
+    ens = tiny(2)
     obs = batch()[0]
     torch.manual_seed(4)
     plain, _ = R.actor_alpha_loss(ens, obs, -float(ACT))
@@ -730,7 +702,7 @@ def test_the_damping_term_weakens_the_penalty_under_budget_and_strengthens_it_ov
 
 
 def test_a_reset_restores_the_members_softplus_multiplier_and_its_adam_state():
-    ens = tiny(2, softplus=True)
+    ens = tiny(2)
     opt = R.make_optimizers(ens, 1e-3, 5e-2)
     for i in range(5):
         R.wcsac_update(ens, opt, batch(seed=i), 0.99, 0.1, -float(ACT), 0.0, 10.0)  # d = 0: lambda climbs
@@ -784,33 +756,3 @@ def test_evaluations_log_the_discounted_cost_met_beside_the_critics_q_c_and_cvar
     assert math.isclose(float(rows[-1]["critic_qc"]), ens.qc(s0, a0)[0].item(), rel_tol=1e-5)
     assert math.isclose(float(rows[-1]["critic_cvar"]), ens.cvar(s0, a0).item(), rel_tol=1e-5)
     assert float(rows[-1]["critic_cvar"]) > float(rows[-1]["critic_qc"])  # alpha_risk 0.5: CVaR above the mean
-
-
-def test_the_softplus_cost_head_is_the_linear_heads_q_c_through_softplus_and_never_negative():
-    """--cost-head softplus (ours): Q_c = softplus(the linear head's output), the variance head unchanged; what the
-    critic loss, the CVaR and the multiplier read. Same weights, so the two heads differ in that map alone."""
-    torch.manual_seed(0)
-    linear = R.Ensemble(2, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5)
-    softplus = R.Ensemble(2, OBS, ACT, 8, np.full(ACT, -2.0), np.full(ACT, 2.0), 1.0, 0.7, 0.5, cost_head="softplus")
-    softplus.load_state_dict(linear.state_dict())
-    obs, action = batch()[0], batch()[1]
-    (m_lin, v_lin), (m_soft, v_soft) = linear.qc(obs, action), softplus.qc(obs, action)
-    assert (m_lin < 0).any() and (m_soft > 0).all()
-    assert torch.allclose(m_soft, torch.nn.functional.softplus(m_lin)) and torch.equal(v_soft, v_lin)
-    assert torch.allclose(softplus.cvar(obs, action), m_soft + softplus.cvar_weight * v_soft.sqrt())
-    _, _, qc_loss, cvar = R.critic_loss(softplus, batch(), 0.99)
-    assert (cvar > 0).all() and torch.isfinite(qc_loss).all()
-
-
-def test_a_run_with_the_softplus_cost_head_records_it_and_its_critic_never_goes_negative(tmp_run):
-    R.main(["--env", "RDETestCostly-v0", "--hidden-size", "8", "--batch-size", "8", "--learning-starts", "20",
-            "--total-timesteps", "60", "--eval-interval", "30", "--eval-episodes", "1", "--num-members", "1",
-            "--reset-interval", "0", "--cost-head", "softplus", "--save-model", "--no-progress-bar",
-            "--log-dir", tmp_run])
-    assert json.load(open(os.path.join(tmp_run, "config.json")))["cost_head"] == "softplus"
-    logged = float(read_csv(os.path.join(tmp_run, "evals.csv"))[-1]["critic_qc"])
-    s0 = torch.tensor([[0.0, 1.0]])  # the stand-in task's first state: the value logged is the softplus head's
-    for head, same in [("softplus", True), ("linear", False)]:
-        ens = R.Ensemble(1, 2, 1, 8, np.array([-1.0]), np.array([1.0]), 1.0, math.log(2), 0.5, cost_head=head)
-        ens.load_state_dict(torch.load(os.path.join(tmp_run, "model.pt"), weights_only=False)["ensemble"])
-        assert math.isclose(logged, ens.qc(s0, ens.act(s0)[2][0])[0].item(), rel_tol=1e-5) == same
