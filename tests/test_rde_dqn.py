@@ -201,8 +201,9 @@ def test_ensemble_rmsprop_loaded_goes_on_as_the_optimizer_it_was_saved_from_and_
     steps(opt, [w, b], 3)
     steps(loaded, copy, 3)
     assert torch.equal(copy[0], w) and torch.equal(copy[1], b)
+    other = R.EnsembleRMSprop([torch.nn.Parameter(torch.zeros(2, 5)) for _ in copy], lr=1e-2)
     with pytest.raises(RuntimeError):  # load_checkpoint's "does not fit the run's config"
-        loaded.load_state_dict(R.EnsembleRMSprop([torch.nn.Parameter(torch.zeros(2, 5)) for _ in copy], lr=1e-2).state_dict())
+        loaded.load_state_dict(other.state_dict())
     with pytest.raises(ValueError):
         loaded.load_state_dict([])
 
