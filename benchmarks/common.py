@@ -1,9 +1,10 @@
-"""What the throughput benchmarks share: a script's own steps per second, read from the run it writes; the least
-that one more member can cost on this machine (its matrix products' FLOPs at the fastest rate the machine
-multiplies matrices); and the line that says on which machine and day a table was measured."""
+"""What the benchmarks share: a script run as a user runs it, settings measured in alternating rounds, the N = 2
+against N = 1 table with its floor (the least a second member can cost here: docs/speed.md), the machine's line."""
+import contextlib
 import csv
 import datetime
 import importlib.util
+import io
 import os
 import platform
 import statistics
@@ -16,19 +17,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 
-def script_sps(module, argv, learning_starts):
-    """Runs the script `module` (its file, so another checkout's too) with `argv` in a fresh process, as a user runs
-    it: its whole training loop (acting, storing, updating, logging) into a fresh folder, with nothing carried over
-    from the runs before (threads, glibc's thresholds, heap). Returns progress_sps of its run."""
-    run_dir = os.path.join(tempfile.mkdtemp(prefix="throughput_"), "run")
-    run_python(module.__file__, *argv, "--no-progress-bar", "--log-dir", run_dir, "--eval-episodes", "1")
-    return progress_sps(run_dir, learning_starts)
-
-
 def run_python(*argv, env=None):
-    """Runs `python *argv` in a fresh process (with `env`, else this one's environment) and returns what it printed.
-    A failed run ends the benchmark with one line: the command, its exit status and the last line it wrote to stderr
-    (a script's own error line)."""
+    """`python *argv` in a fresh process (environment `env`, else this one's): what it printed; a failed run ends the
+    benchmark with one line, the command, its exit status and its last line on stderr."""
     done = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=env)
     if done.returncode:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
@@ -36,21 +27,25 @@ def run_python(*argv, env=None):
     return done.stdout
 
 
+def script_sps(module, argv, learning_starts):
+    """progress_sps of the script `module` (its file) run with `argv` as a user runs it: a fresh process and folder."""
+    run_dir = os.path.join(tempfile.mkdtemp(prefix="throughput_"), "run")
+    run_python(module.__file__, *argv, "--no-progress-bar", "--log-dir", run_dir, "--eval-episodes", "1")
+    return progress_sps(run_dir, learning_starts)
+
+
 def progress_sps(run_dir, learning_starts):
-    """A run's environment steps per second over the episodes wholly after learning starts, from the SPS column of
-    its progress.csv (which leaves evaluation time out)."""
+    """A run's env steps per second over the episodes wholly after learning starts (its progress.csv's SPS)."""
     with open(os.path.join(run_dir, "progress.csv"), newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["global_step"]) - int(r["episodic_length"]) >= learning_starts]
+        rows = [(int(r["episodic_length"]), float(r["SPS"])) for r in csv.DictReader(f)
+                if int(r["global_step"]) - int(r["episodic_length"]) >= learning_starts]
     if not rows:
-        raise RuntimeError(f"no episode ended after learning started in {run_dir}: run longer")
-    return sum(int(r["episodic_length"]) for r in rows) / sum(int(r["episodic_length"]) / float(r["SPS"])
-                                                               for r in rows)
+        raise SystemExit(f"no episode ended after learning started in {run_dir}: run longer")
+    return sum(n for n, _ in rows) / sum(n / sps for n, sps in rows)
 
 
 def script_from(folder, name):
-    """The script `name` (e.g. "rde_dqn") of another checkout `folder` (a worktree of an earlier commit: git
-    worktree add DIR COMMIT) as a module of its own: script_sps runs its file, ab_update.py and step_parts.py its
-    functions."""
+    """For --before: the script `name` of another checkout `folder` (`git worktree add DIR COMMIT`) as a module."""
     path = os.path.join(folder, f"{name}.py")
     if not os.path.isfile(path):
         raise SystemExit(f"--before: no {name}.py in {folder}")
@@ -60,25 +55,17 @@ def script_from(folder, name):
     return module
 
 
-def print_ratios(sps, a, b):
-    """One line of a / b per round of rounds_table's {name: [sps]} and the ratio of their medians."""
-    ratios = " ".join(f"{x / y:.2f}" for x, y in zip(sps[a], sps[b]))
-    print(f"# {a}/{b} by round: {ratios}; of the medians: "
-          f"{statistics.median(sps[a]) / statistics.median(sps[b]):.2f}", flush=True)
-
-
 def machine_line(device):
     cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
+               platform.processor())  # Linux
     gpu = f", {torch.cuda.get_device_name()}" if device.type == "cuda" else ""
     return (f"{datetime.date.today()}, {cpu}{gpu}, {os.cpu_count()} CPUs, torch {torch.__version__} with "
             f"{torch.get_num_threads()} threads, device {device}")
 
 
 def rounds_table(measure, names, rounds):
-    """Measures each of `names` once per round, interleaved and in reverse order every other round (a, b, c,
-    c, b, a, ...), so that a machine that speeds up or slows down during the run affects all alike, and none is
-    always measured first. Returns {name: [sps of each round]}."""
+    """{name: [measure(name) of each round]}, the order reversed every other round (a, b, c, c, b, a, ...): a machine
+    that speeds up or slows down affects all alike, and none is always first."""
     out = {name: [] for name in names}
     for i in range(rounds):
         for name in names if i % 2 == 0 else names[::-1]:
@@ -86,56 +73,32 @@ def rounds_table(measure, names, rounds):
     return out
 
 
-def step_timer(step, calls):
-    """A function timing `step()`: the median seconds of `calls` calls; it is called once here, as a warm-up."""
-    def seconds():
-        times = []
-        for _ in range(calls):
-            start = time.perf_counter()
-            step()
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
-    seconds()
-    return seconds
-
-
-def print_against_plain(sps, ours):
-    """The table of `ours` against the plain-torch loop ("plain") from rounds_table's {name: [sps]}: steps per
-    second of each round, their ratio, and the medians."""
-    print(f"{'round':>5} {'plain SPS':>10} {ours + ' SPS':>12} {ours + '/plain':>14}")
-    for i, (a, b) in enumerate(zip(sps["plain"], sps[ours]), start=1):
-        print(f"{i:>5} {a:>10.1f} {b:>12.1f} {b / a:>14.2f}", flush=True)
-    ratios = [b / a for a, b in zip(sps["plain"], sps[ours])]
-    print(f"{'median':>5} {statistics.median(sps['plain']):>10.1f} {statistics.median(sps[ours]):>12.1f} "
-          f"{statistics.median(ratios):>14.2f}   (target >= 1)", flush=True)
+def print_against(sps, ours, other):
+    """`ours` against `other` from rounds_table's {name: [sps]}: each round's rates and ratio, then the medians."""
+    w = max(10, len(other) + 4), max(10, len(ours) + 4), max(10, len(ours) + len(other) + 1)  # the columns' widths
+    print(f"{'round':>6} {other + ' SPS':>{w[0]}} {ours + ' SPS':>{w[1]}} {ours + '/' + other:>{w[2]}}")
+    ratios = [b / a for a, b in zip(sps[other], sps[ours])]
+    rows = [*zip(range(1, len(ratios) + 1), sps[other], sps[ours], ratios)]
+    for i, a, b, ratio in rows + [("median", *map(statistics.median, (sps[other], sps[ours], ratios)))]:
+        print(f"{i:>6} {a:>{w[0]}.1f} {b:>{w[1]}.1f} {ratio:>{w[2]}.2f}", flush=True)
 
 
 def flops_per_step(module, argv, learning_starts=300, steps=20):
-    """FLOPs of the matrix products (and convolutions) of one environment step after learning starts, counted by
-    torch's FlopCounterMode over the script's own main() with `argv` and --learning-starts `learning_starts` (which
-    overrides any in argv): two runs that differ by `steps` learning steps, so that set-up, random steps and the
-    final evaluation cancel."""
+    """The matrix products' (and convolutions') FLOPs of one env step after learning starts: two runs of main() that
+    differ by `steps` learning steps, at this process's thread count (else fit_threads would change it here)."""
     def total(n):
-        with FlopCounterMode(display=False) as counter:
+        with (FlopCounterMode(display=False) as counter, contextlib.redirect_stdout(io.StringIO()),
+              contextlib.redirect_stderr(io.StringIO())):  # the runs' own log lines
             module.main([*argv, "--learning-starts", str(learning_starts), "--total-timesteps", str(n),
-                         "--no-progress-bar", "--eval-episodes", "1",
+                         "--threads", str(torch.get_num_threads()), "--no-progress-bar", "--eval-episodes", "1",
                          "--log-dir", os.path.join(tempfile.mkdtemp(prefix="flops_"), "run")])
         return counter.get_total_flops()
     return (total(learning_starts + 2 * steps) - total(learning_starts + steps)) / steps
 
 
-def member_flops_per_step(module, argv):
-    """One member's share of flops_per_step: N = 2's count less N = 1's."""
-    return (flops_per_step(module, [*argv, "--num-members", "2"])
-            - flops_per_step(module, [*argv, "--num-members", "1"]))
-
-
 def matmul_rate(hidden, batch, tries=30):
-    """The fastest this machine multiplies matrices of a hidden layer's sizes, in FLOP/s: [rows, hidden] by
-    [hidden, hidden] with rows `batch` and 2 * `batch`, as one product (mm) or 1, 2 and 4 at once (bmm), the best
-    of `tries` timings each. A member's products are of these sizes or smaller and thinner (the first and last
-    layers, the transposed products of backward), which run no faster, so their FLOPs over this rate is the
-    least time they take."""
+    """The fastest this machine multiplies [rows, hidden] by [hidden, hidden] matrices (rows `batch` and 2 * `batch`,
+    one product or 1, 2 and 4 at once), in FLOP/s: a member's products, of these sizes or thinner, run no faster."""
     best = 0.0
     for rows in (batch, 2 * batch):
         for stack in (None, 1, 2, 4):
@@ -151,41 +114,35 @@ def matmul_rate(hidden, batch, tries=30):
     return best
 
 
-def print_cost_header(first):
+def print_cost_table(first, tasks, rounds, batch=""):
+    """N = 2 against N = 1 for `tasks` (name, {label: script}, argv, learning_starts, floor): each script ("" this
+    checkout's, "before" --before's) at N = 1 and 2 in the same rounds; the floor only for MLPs (floor True)."""
+    rate = matmul_rate(256, 256)
+    print(f"# the fastest matrix product here: {rate / 1e9:.0f} GFLOP/s (benchmarks/common.py matmul_rate)")
     print(f"{first:<52} {'round':>5} {'N=1 SPS':>8} {'N=2 SPS':>8} {'N2/N1':>6} {'floor':>6} {'member ms':>9}")
+    for name, scripts, argv, learning_starts, floor in tasks:
+        flops = {n: flops_per_step(scripts[""], [*argv, "--num-members", str(n)]) for n in (1, 2)} if floor else {}
+        member_flops = flops[2] - flops[1] if floor else None  # one member's: N = 2's less N = 1's
 
-
-def print_cost_legend(batch=""):
+        def run(key):  # key: (label, N)
+            return script_sps(scripts[key[0]], [*argv, "--num-members", str(key[1])], learning_starts)
+        sps = rounds_table(run, [(label, n) for label in scripts for n in (1, 2)], rounds)
+        for label in scripts:
+            title = f"{name} ({member_flops / 1e9:.2f} GFLOP) {label}" if floor else f"{name} {label}"
+            print_cost_rows(title.rstrip(), {n: sps[label, n] for n in (1, 2)}, member_flops, rate)
     print(f"# N2/N1: time per env step of N = 2 over N = 1. GFLOP: one member's matrix products per env step{batch}\n"
           "# (FlopCounterMode). floor: 1 + those FLOPs at the fastest rate over the N = 1 step's time, the N2/N1 of a\n"
-          "# second member that cost its matrix products at that rate and nothing else. member ms: an N = 2 step's\n"
-          "# time less an N = 1 step's (what the second member adds), in ms; it moves less than N2/N1 when N = 1's\n"
-          "# fixed costs change")
-
-
-def print_cost_table(name, run, scripts, rounds, member_flops=None, rate=None):
-    """N = 2 against N = 1 for each of `scripts` ({label: module}; label "" for this checkout's, "before" for
-    --before's), all in the same rounds: run(module, n) gives steps per second; a print_cost_rows block each, its
-    label after the name."""
-    keys = [(label, n) for label in scripts for n in (1, 2)]
-    sps = rounds_table(lambda key: run(scripts[key[0]], key[1]), keys, rounds)
-    for label in scripts:
-        print_cost_rows(f"{name} {label}".rstrip(), {n: sps[(label, n)] for n in (1, 2)}, member_flops, rate)
+          "# second member costing its products at that rate and nothing else. member ms: an N = 2 step's time less\n"
+          "# an N = 1 step's (what the second member adds; it moves less than N2/N1 when N = 1's fixed costs change)")
 
 
 def print_cost_rows(name, sps, member_flops=None, rate=None):
-    """The rows of one task in an N = 2 against N = 1 table, from rounds_table's {1: [sps], 2: [sps]}: steps per
-    second of each round and their medians, the time ratio N2/N1, and (given one member's matrix-product FLOPs per
-    step and the machine's fastest `rate`) its floor 1 + (member_flops / rate) / (an N = 1 step's time): the N2/N1
-    of a second member that cost its matrix products at that rate and nothing else."""
-    floors = [1 + member_flops / rate * a if member_flops else None for a in sps[1]]
-    extra = [1e3 / b - 1e3 / a for a, b in zip(sps[1], sps[2])]  # ms per env step the second member adds
-
-    def cell(x):
-        return f"{x:>6.2f}" if x is not None else f"{'-':>6}"
-    for i, (a, b, floor, ms) in enumerate(zip(sps[1], sps[2], floors, extra), start=1):
-        print(f"{name:<52} {i:>5} {a:>8.1f} {b:>8.1f} {a / b:>6.2f} {cell(floor)} {ms:>9.2f}", flush=True)
-    median_floor = statistics.median(floors) if member_flops else None
-    print(f"{name:<52} {'median':>5} {statistics.median(sps[1]):>8.1f} {statistics.median(sps[2]):>8.1f} "
-          f"{statistics.median([a / b for a, b in zip(sps[1], sps[2])]):>6.2f} {cell(median_floor)} "
-          f"{statistics.median(extra):>9.2f}", flush=True)
+    """One task's rows from rounds_table's {1: [sps], 2: [sps]}: rates, N2/N1, floor, member ms, then the medians."""
+    ratios = [a / b for a, b in zip(sps[1], sps[2])]
+    floors = [1 + member_flops / rate * a for a in sps[1]] if member_flops else [None] * len(ratios)
+    extra = [1e3 / b - 1e3 / a for a, b in zip(sps[1], sps[2])]
+    median = ("median", *map(statistics.median, (sps[1], sps[2], ratios)), member_flops and statistics.median(floors),
+              statistics.median(extra))
+    for i, a, b, ratio, floor, ms in [*zip(range(1, len(ratios) + 1), sps[1], sps[2], ratios, floors, extra), median]:
+        floor = f"{floor:>6.2f}" if floor else f"{'-':>6}"
+        print(f"{name:<52} {i:>5} {a:>8.1f} {b:>8.1f} {ratio:>6.2f} {floor} {ms:>9.2f}", flush=True)

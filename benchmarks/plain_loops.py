@@ -1,12 +1,6 @@
-"""Plain-torch DQN and SAC training loops: the yardstick of benchmarks/throughput*.py.
-
-What a careful user writes without an ensemble: nn.Sequential networks, torch.optim.Adam with its defaults,
-a numpy replay buffer, one gradient step per environment step after learning starts. Each loop does the work
-of rde_dqn.py / rde_sac.py at N = 1, no less: the same networks, losses (DQN: Huber, gradients clipped at norm
-10, a hard target copy every --target-update-interval steps; SAC: twin critics, actor and temperature updated
-every step, Polyak targets), batch and schedule. It logs nothing and evaluates nothing. Returns environment
-steps per second over the steps after learning starts.
-"""
+"""Plain-torch DQN and SAC loops, the yardstick of benchmarks/throughput*.py: what a careful user writes without an
+ensemble (nn.Sequential, torch.optim.Adam, a numpy buffer) for rde_dqn.py's / rde_sac.py's work at N = 1 (the same
+networks, losses, batch and schedule; no logs, no evaluation). Each returns env steps/s after learning starts."""
 import math
 import time
 
@@ -18,17 +12,14 @@ import torch.nn.functional as F
 
 
 def mlp(sizes):
-    layers = []
-    for i, o in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(i, o), nn.ReLU()]
-    return nn.Sequential(*layers[:-1])
+    layers = [layer for i, o in zip(sizes[:-1], sizes[1:]) for layer in (nn.Linear(i, o), nn.ReLU())]
+    return nn.Sequential(*layers[:-1])  # no ReLU after the output layer
 
 
 def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64, batch_size=128, lr=2.5e-4,
               gamma=0.99, target_update_interval=500, seed=0, hidden_sizes=None, huber=True, max_grad_norm=10.0):
-    """DQN with rde_dqn.py's MLP (4 hidden layers), epsilon-greedy with the same linear schedule. With
-    hidden_sizes=(120, 84), huber=False, max_grad_norm=None: the work of CleanRL's dqn.py (its MLP, MSE loss, no
-    gradient clipping), the yardstick of that script's own overhead."""
+    """DQN with rde_dqn.py's MLP (4 hidden layers), epsilon-greedy with the same linear schedule; with hidden_sizes=
+    (120, 84), huber=False, max_grad_norm=None the work of CleanRL's dqn.py (its MLP, MSE loss, no clipping)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = gym.make(env_id)
@@ -39,8 +30,7 @@ def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64,
     optimizer = torch.optim.Adam(q.parameters(), lr=lr)
     capacity = learning_starts + steps
     buf_obs, buf_next = np.zeros((capacity, obs_dim), np.float32), np.zeros((capacity, obs_dim), np.float32)
-    buf_action, buf_reward, buf_done = np.zeros(capacity, np.int64), np.zeros(capacity, np.float32), \
-        np.zeros(capacity, np.float32)
+    buf_action, buf_reward, buf_done = (np.zeros(capacity, dtype) for dtype in (np.int64, np.float32, np.float32))
     obs, _ = env.reset(seed=seed)
     for t in range(1, learning_starts + steps + 1):
         if t == learning_starts + 1:
@@ -57,9 +47,8 @@ def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64,
         obs = env.reset()[0] if terminated or truncated else next_obs
         if t > learning_starts:
             idx = rng.integers(0, t, batch_size)
-            b_obs, b_next = torch.as_tensor(buf_obs[idx]), torch.as_tensor(buf_next[idx])
-            b_action, b_reward = torch.as_tensor(buf_action[idx]), torch.as_tensor(buf_reward[idx])
-            b_done = torch.as_tensor(buf_done[idx])
+            b_obs, b_action, b_reward, b_next, b_done = (torch.as_tensor(buf[idx]) for buf in
+                                                         (buf_obs, buf_action, buf_reward, buf_next, buf_done))
             with torch.no_grad():
                 target = b_reward + gamma * (1 - b_done) * q_target(b_next).max(dim=1).values
             q_taken = q(b_obs).gather(1, b_action.unsqueeze(1)).squeeze(1)
@@ -75,16 +64,15 @@ def plain_dqn(env_id="CartPole-v1", steps=3000, learning_starts=1000, hidden=64,
 
 
 def plain_sac(env_id="Pendulum-v1", steps=1000, learning_starts=1000, hidden=256, batch_size=256, lr=3e-4,
-              gamma=0.99, tau=0.005, seed=0, make_env=gym.make):
+              gamma=0.99, tau=0.005, seed=0):
     """SAC as rde_sac.py's at N = 1: tanh-Gaussian actor (log-std in [-5, 2]), twin critics with Polyak targets,
     learned temperature with target entropy -dim(A), every update every step."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    env = make_env(env_id)
+    env = gym.make(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     low, high = env.action_space.low, env.action_space.high
-    scale, bias = torch.as_tensor((high - low) / 2, dtype=torch.float32), torch.as_tensor((high + low) / 2,
-                                                                                         dtype=torch.float32)
+    scale, bias = (torch.as_tensor(x, dtype=torch.float32) for x in ((high - low) / 2, (high + low) / 2))
     actor = mlp([obs_dim, hidden, hidden, 2 * act_dim])
     critics = nn.ModuleList(mlp([obs_dim + act_dim, hidden, hidden, 1]) for _ in range(2))
     targets = nn.ModuleList(mlp([obs_dim + act_dim, hidden, hidden, 1]) for _ in range(2))
@@ -105,7 +93,6 @@ def plain_sac(env_id="Pendulum-v1", steps=1000, learning_starts=1000, hidden=256
     def q_min(nets, o, a):
         x = torch.cat([o, a], dim=-1)
         return torch.min(nets[0](x), nets[1](x)).squeeze(-1)
-
     capacity = learning_starts + steps
     buf = np.zeros((capacity, 2 * obs_dim + act_dim + 2), np.float32)
     obs, _ = env.reset(seed=seed)

@@ -26,18 +26,19 @@ def test_the_gpu_check_runs_its_commands_here_on_the_cpu(tmp_path):
     rows = [line.split() for line in r.stdout.splitlines() if line.startswith("rde_")]
     assert [row[0] for row in rows] == ["rde_sac", "rde_dqn", "rde_wcsac"]  # (the Atari row: same code, slower)
     for row in rows:
-        assert float(row[-4]) > 0 and float(row[-3]) > 0, row  # N=1 and N=2 steps/s
+        assert row[2:4] == ["MLP", "32"] and float(row[-5]) > 0 and float(row[-4]) > 0, row  # N=1 and N=2 steps/s
         assert row[-2:] == ["identical", "logs"], row  # the killed-and-resumed run wrote the uninterrupted logs
 
 
 def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
     """benchmarks/common.py flops_per_step, from which the throughput benchmarks' floor comes: the difference of
     two runs of main() is exactly one SAC update and one action choice per env step (set-up, random steps and
-    the final evaluation cancel), and a second member doubles it: member_flops_per_step is one member's count."""
+    the final evaluation cancel), and a second member doubles it, so that N = 2's count less N = 1's (what
+    print_cost_table takes for one member) is one member's count."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import numpy as np
     import torch
-    from common import flops_per_step, member_flops_per_step
+    from common import flops_per_step
     from torch.utils.flop_counter import FlopCounterMode
     R = load("rde_sac")
     flags = ["--env", "Pendulum-v1", "--hidden-size", "16", "--batch-size", "32", "--reset-interval", "0",
@@ -52,17 +53,16 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
         R.composite_action(ens, torch.zeros(3), 1.0, 0)
     assert one == counter.get_total_flops() > 0
     assert flops_per_step(R, flags + ["--num-members", "2"], learning_starts=40, steps=5) == 2 * one
-    assert member_flops_per_step(R, flags) == one  # (its default: 300 random steps, then 20 and 40 learning steps)
 
 
 def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp_path, capsys):
     """--before DIR: benchmarks/common.py script_from loads DIR's script as a module of its own (not this
     checkout's), and script_sps runs that file in a fresh process (which writes its pid and its run); a run that
-    fails (common.run_python's, which contention.py, freed_memory.py and step_parts.py run their children with, in
-    the environment given) and a folder without the script are one-line exits."""
+    fails (common.run_python's, which contention.py runs its children with, in the environment given) and a folder
+    without the script are one-line exits; print_against gives each round's ratio and the medians."""
     import pytest
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    from common import print_ratios, run_python, script_from, script_sps
+    from common import print_against, run_python, script_from, script_sps
     marker = tmp_path / "pid"
     (tmp_path / "rde_dqn.py").write_text(open(os.path.join(ROOT, "rde_dqn.py")).read()
                                          + f"open({str(marker)!r}, 'w').write(str(os.getpid()))\n")
@@ -73,12 +73,14 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
              "--total-timesteps", "120", "--eval-interval", "1000"]
     sps = script_sps(before, flags, 20)
     assert sps > 0 and int(marker.read_text()) != os.getpid()
-    with pytest.raises(SystemExit, match="exited 2: .*--batch-size must be"):
+    with pytest.raises(SystemExit, match="exited 2: .*--batch-size"):
         script_sps(before, flags + ["--batch-size", "0"], 20)
     assert int(run_python("-c", "import os; print(os.getpid())")) != os.getpid()  # what the child printed
     assert run_python("-c", "import os; print(os.environ['RDE_X'])", env={**os.environ, "RDE_X": "7"}) == "7\n"
-    print_ratios({"a": [2.0, 3.0, 4.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
-    assert capsys.readouterr().out.strip().endswith("a/b by round: 2.00 3.00 2.00; of the medians: 3.00")
+    print_against({"a": [2.0, 3.0, 4.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    assert rows == [["round", "b", "SPS", "a", "SPS", "a/b"], ["1", "1.0", "2.0", "2.00"], ["2", "1.0", "3.0", "3.00"],
+                    ["3", "2.0", "4.0", "2.00"], ["median", "1.0", "3.0", "2.00"]]
     with pytest.raises(SystemExit, match=f"--before: no rde_sac.py in {tmp_path}"):
         script_from(str(tmp_path), "rde_sac")
 
@@ -86,10 +88,13 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
 def test_the_benchmarks_cost_rows_give_n2_over_n1_its_floor_and_the_second_members_time(capsys):
     """benchmarks/common.py print_cost_rows on hand numbers: N = 1 at 100 and 50 steps/s, N = 2 at 50 and 40: N2/N1
     2.00 and 1.25, floor 1 + (1e9 FLOP / 1e11 FLOP/s) * N = 1's steps/s, member ms 1000/50 - 1000/100 = 10 and
-    1000/40 - 1000/50 = 5; the median row the medians of those."""
+    1000/40 - 1000/50 = 5; the median row the medians of those; no FLOPs (a CNN): no floor."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     from common import print_cost_rows
     print_cost_rows("task", {1: [100.0, 50.0], 2: [50.0, 40.0]}, member_flops=1e9, rate=1e11)
     rows = [line.split()[1:] for line in capsys.readouterr().out.splitlines()]
     assert rows == [["1", "100.0", "50.0", "2.00", "2.00", "10.00"], ["2", "50.0", "40.0", "1.25", "1.50", "5.00"],
                     ["median", "75.0", "45.0", "1.62", "1.75", "7.50"]]
+    print_cost_rows("task", {1: [100.0], 2: [50.0]})
+    assert [line.split()[1:] for line in capsys.readouterr().out.splitlines()] == [
+        ["1", "100.0", "50.0", "2.00", "-", "10.00"], ["median", "100.0", "50.0", "2.00", "-", "10.00"]]
