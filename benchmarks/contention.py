@@ -1,9 +1,8 @@
-"""A run beside other work: rde_sac.py's whole-process wall time on a quiet machine and beside one busy process that
-this benchmark starts itself (a Python loop that never sleeps), for the default thread choice (--threads 0: the
-cores other processes leave free, rde_sac.Threads), torch's own default (one thread per core: --threads = cores)
-and OMP_NUM_THREADS=1. Settings alternate round by round; the machine and date are printed first.
+"""A run beside other work: rde_sac.py's whole-process wall time alone (quiet), beside one busy process this benchmark
+starts (a Python loop), and as one of two runs started together (seeds 1 and 2; the slower's time), for --threads 0
+(the default: fit_threads takes the cores other processes leave free), torch's own --threads <cores>, OMP_NUM_THREADS=1.
 
-    python benchmarks/contention.py               # about 10 minutes on 2 CPU cores
+    python benchmarks/contention.py               # about 15 minutes on 2 CPU cores
     python benchmarks/contention.py --rounds 1
 """
 import argparse
@@ -13,9 +12,10 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:0] = [os.path.dirname(HERE), HERE]
+sys.path.insert(0, HERE)
 import torch  # noqa: E402
 from common import machine_line, run_python  # noqa: E402
 
@@ -26,45 +26,49 @@ RUN = ["--env", "Pendulum-v1", "--total-timesteps", "2500", "--learning-starts",
 CORES = len(os.sched_getaffinity(0))
 SETTINGS = {"default (--threads 0)": ([], {}), f"torch's default (--threads {CORES})": (["--threads", str(CORES)], {}),
             "OMP_NUM_THREADS=1": ([], {"OMP_NUM_THREADS": "1"})}
+LOADS = {"quiet": 1, "busy": 1, "together": 2}  # how many runs start at once
 
 
-def wall_seconds(flags, env_extra):
-    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    env.update(env_extra)
-    with tempfile.TemporaryDirectory() as tmp:
+def wall_seconds(flags, env_extra, runs):
+    """The wall seconds of each of `runs` rde_sac.py runs started at the same moment, seeds 1, 2, ..."""
+    env = {**{k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}, **env_extra}
+    with tempfile.TemporaryDirectory() as tmp, ThreadPoolExecutor(runs) as pool:
         start = time.time()
-        script = os.path.join(os.path.dirname(HERE), "rde_sac.py")
-        run_python(script, *RUN, *flags, "--log-dir", os.path.join(tmp, "run"), env=env)
-        return time.time() - start
+
+        def seconds(seed):
+            run_python(os.path.join(os.path.dirname(HERE), "rde_sac.py"), *RUN, *flags, "--seed", str(seed),
+                       "--log-dir", os.path.join(tmp, str(seed)), env=env)
+            return time.time() - start
+        return list(pool.map(seconds, range(1, runs + 1)))
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--rounds", type=int, default=2, help="rounds of the side-by-side measurements")
+    p.add_argument("--rounds", type=int, default=2, help="rounds of the measurements")
     args = p.parse_args(argv)
-    print(f"# rde_sac.py beside other work: {machine_line(torch.device('cpu'))}", flush=True)
-    print("# " + " ".join(["rde_sac.py", *RUN]))
-    times = {(name, load): [] for name in SETTINGS for load in ("quiet", "busy")}
+    print(f"# rde_sac.py beside other work: {machine_line(torch.device('cpu'))}\n# rde_sac.py {' '.join(RUN)}")
+    times = {(name, load): [] for name in SETTINGS for load in LOADS}  # the slower run's seconds, round by round
     for _ in range(args.rounds):
-        for load in ("quiet", "busy"):
+        for load, runs in LOADS.items():
             busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load == "busy" else None
             try:
                 for name, (flags, env) in SETTINGS.items():
-                    times[name, load].append(wall_seconds(flags, env))
-                    print(f"# {name}, {load}: {times[name, load][-1]:.1f} s", flush=True)
+                    seconds = wall_seconds(flags, env, runs)
+                    times[name, load].append(max(seconds))
+                    print(f"# {name}, {load}: {', '.join(f'{t:.1f}' for t in seconds)} s", flush=True)
             finally:
                 if busy:
                     busy.kill()
-                    busy.wait()
-    print(f"\n{'setting':<28} {'quiet (s)':>14} {'one busy process (s)':>22} {'busy/quiet':>10}")
+    print(f"\n{'setting':<30} {'quiet (s)':>14} {'one busy process (s)':>22} {'busy/quiet':>10} "
+          f"{'two together (s)':>18} {'together/quiet':>14}")
     for name in SETTINGS:
-        quiet, loaded = times[name, "quiet"], times[name, "busy"]
-        print(f"{name:<28} {', '.join(f'{t:.1f}' for t in quiet):>14} {', '.join(f'{t:.1f}' for t in loaded):>22} "
-              f"{statistics.median(loaded) / statistics.median(quiet):>10.2f}")
-    default, torch_default = statistics.median(times["default (--threads 0)", "quiet"]), statistics.median(
-        times[f"torch's default (--threads {CORES})", "quiet"])
-    print(f"\nquiet: default / torch's default = {default / torch_default:.2f} (target <= 1.10); "
-          f"busy / quiet of the default: target <= 1.6")
+        quiet, busy, together = (", ".join(f"{t:.1f}" for t in times[name, load]) for load in LOADS)
+        median = {load: statistics.median(times[name, load]) for load in LOADS}
+        print(f"{name:<30} {quiet:>14} {busy:>22} {median['busy'] / median['quiet']:>10.2f} {together:>18} "
+              f"{median['together'] / median['quiet']:>14.2f}")
+    default, torch_default = (statistics.median(times[name, "quiet"]) for name in list(SETTINGS)[:2])
+    print(f"\ntargets: beside one busy process <= 1.7 x quiet, two runs together <= 1.5 x one alone (the default); "
+          f"quiet, default / torch's default = {default / torch_default:.2f} (target <= 1.10)")
 
 
 if __name__ == "__main__":

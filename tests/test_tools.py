@@ -85,6 +85,33 @@ def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp
         script_from(str(tmp_path), "rde_sac")
 
 
+def test_contention_starts_two_runs_together_and_times_each(monkeypatch):
+    """benchmarks/contention.py wall_seconds: `runs` runs of rde_sac.py started at the same moment, seeds 1, 2, ...,
+    each in its own folder and in the environment given (OMP_NUM_THREADS only where the setting gives it), each
+    timed from the common start to its own end."""
+    import threading
+    import time
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import contention
+    calls, started = [], threading.Barrier(2, timeout=10)  # both must be running at once, or this times out
+
+    def fake_run(*argv, env):
+        calls.append((argv, env))
+        started.wait()
+        time.sleep(0.2 if "1" == argv[argv.index("--seed") + 1] else 0.4)
+    monkeypatch.setattr(contention, "run_python", fake_run)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    seconds = contention.wall_seconds(["--threads", "2"], {}, 2)
+    assert 0.2 <= seconds[0] < seconds[1] < 2 and len(calls) == 2
+    seeds = sorted(argv[argv.index("--seed") + 1] for argv, _ in calls)
+    folders = {argv[argv.index("--log-dir") + 1] for argv, _ in calls}
+    assert seeds == ["1", "2"] and len(folders) == 2 and all(argv[-6:-4] == ("--threads", "2") for argv, _ in calls)
+    assert all("OMP_NUM_THREADS" not in env for _, env in calls)
+    started = threading.Barrier(1)  # one run alone
+    contention.wall_seconds([], {"OMP_NUM_THREADS": "1"}, 1)
+    assert calls[-1][1]["OMP_NUM_THREADS"] == "1" and calls[-1][0][0].endswith("rde_sac.py")
+
+
 def test_the_benchmarks_cost_rows_give_n2_over_n1_its_floor_and_the_second_members_time(capsys):
     """benchmarks/common.py print_cost_rows on hand numbers: N = 1 at 100 and 50 steps/s, N = 2 at 50 and 40: N2/N1
     2.00 and 1.25, floor 1 + (1e9 FLOP / 1e11 FLOP/s) * N = 1's steps/s, member ms 1000/50 - 1000/100 = 10 and
