@@ -1,12 +1,7 @@
 #!/usr/bin/env bash
-# The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 3, Fig. 4b) on 2 CPU cores, in
-# about 20 minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, on
-#   - Pendulum-v1 with rde_sac.py (SAC),
-#   - CartPole-v1 and MiniGrid-Empty-5x5-v0 with rde_dqn.py (DQN),
-# with resets frequent enough that SR+X is reset 3 times and RDE+X 6 or 7 times per run (T_reset is
-# counted in gradient steps of one member, so RDE's N=2 members are reset twice as often as SR's one,
-# each member as often as SR's agent: Sec. 4.1). Then report.py writes its figures and tables to docs/.
-#
+# The mini-reproduction of the paper's collapse claim (Sec. 4.2-4.3, Fig. 3, Fig. 4b) on 2 CPU cores, in about 20
+# minutes (docs/reproduce.md gives the measured times): X, SR+X and RDE+X, 3 seeds each, SR+X reset 3 times and RDE+X
+# 6 or 7 times per run, on the tasks below. Then report.py writes its figures and tables to docs/collapse.
 #   bash benchmarks/collapse.sh                          # everything (run folders under runs/collapse)
 #   PARTS=sac SEEDS="1" bash benchmarks/collapse.sh      # one part, one seed: a quick check
 # Runs already complete are skipped (sweep.py), so an interrupted reproduction continues where it stopped.
@@ -31,9 +26,8 @@ need() {  # need SCRIPT FLAG...
   [ -z "$missing" ] || { echo "collapse.sh: $script has no$missing" >&2; exit 2; }
 }
 
-# T_reset is counted in gradient steps of one member: SR+X is reset every T_reset env steps (RR 1) and
-# RDE+X every T_reset / 2, so that at each of RDE's resets the other member has trained for T_reset / 2
-# steps. An evaluation at a reset step scores the agent before that reset (every script evaluates first).
+# T_reset is counted in gradient steps of one member: SR+X is reset every T_reset env steps (RR 1) and RDE+X
+# every T_reset / 2, so that at each of RDE's resets the other member has trained for T_reset / 2 steps.
 # SAC on Pendulum-v1: 20k steps at RR 1; SR resets at 6k, 12k, 18k; RDE every 3k. lr 1e-3: with 3e-4 a
 # fresh member needed about 5k steps to relearn, so RDE's other member was still poor at each reset.
 SAC_RESET=6000
@@ -46,9 +40,8 @@ CARTPOLE=(--total-timesteps 30000 --lr 1e-3 --batch-size 64 --exploration-steps 
           --eval-episodes 3)
 # DQN on MiniGrid-Empty-5x5-v0: 30k steps at RR 1, epsilon 0.9 -> 0.05 over the first 8k, a smaller and
 # faster-learning network than Table 8's, the paper's reward scale (R_1 = 10, rde_dqn.py's default on MiniGrid);
-# SR resets at 8k, 16k, 24k; RDE every 4k. gamma 0.9, not Table 8's 0.99: at 0.99 DQN solves the room within 4k
-# steps and then loses it in every seed (the first layer's ReLUs die and the start state's Q-values end within
-# 0.004 of each other, so the greedy policy loops), which leaves no policy for a reset to lose.
+# SR resets at 8k, 16k, 24k; RDE every 4k. gamma 0.9, not Table 8's 0.99: at 0.99 DQN solves the room and then loses
+# it by itself in every seed, which leaves no policy for a reset to lose (docs/rde_dqn.md says why).
 MINIGRID_RESET=8000
 MINIGRID=(--total-timesteps 30000 --learning-starts 1000 --hidden-size 64 --batch-size 64 --lr 5e-4
           --exploration-steps 8000 --target-update-interval 500 --eval-interval 1000 --eval-episodes 10 --gamma 0.9)

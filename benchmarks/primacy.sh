@@ -1,13 +1,11 @@
 #!/usr/bin/env bash
 # The primacy-bias claim at a scale 2 CPU cores can run (the paper's Fig. 2: the base agent loses sample
 # efficiency as the replay ratio grows, a reset recovers it, RDE recovers it without collapses). Two parts:
-#   pilot  one seed each of the base agent (SAC, one member, no reset) in the candidate settings, to find one
-#          where the agent is clearly hurt: RR 1 against RR 8, and RR 1 with and without a priming burst
-#          (--prime-updates: Nikishin et al. 2022, Sec. 3). Only the base agent: the pilot picks the setting,
-#          not the winner.
+#   pilot  one seed each of the base agent (SAC, one member, no reset) in the candidate settings, to find one where
+#          it is clearly hurt: RR 1 against RR 8, and RR 1 with and without a priming burst (--prime-updates:
+#          Nikishin et al. 2022, Sec. 3). Only the base agent: the pilot picks the setting, not the winner.
 #   study  in the setting the pilot picked (fixed below before the study was run): SAC at RR 1, and SAC, SR+SAC
 #          and RDE+SAC in the hurt setting, 3 seeds each; then report.py writes docs/primacy/.
-#
 #   bash benchmarks/primacy.sh                  # both parts (run folders under runs/primacy)
 #   PARTS=study SEEDS="1" bash benchmarks/primacy.sh
 # Runs already complete are skipped (sweep.py), so an interrupted study continues where it stopped.
@@ -46,8 +44,7 @@ if [[ " $PARTS " == *" pilot "* ]]; then  # run on 2026-12-16: two sweeps at a t
 fi
 # The study, fixed after the pilot and before any SR or RDE run: priming, with the small networks (at RR 8 the base
 # agent learned faster than at RR 1 within 30k steps; priming hurt it at both sizes, and the small ones cost a fifth).
-# SAC unprimed, then SAC, SR+SAC and RDE+SAC primed, RR 1, seeds 1-3. T_reset 10000 gradient steps: SR+SAC resets
-# at 10k, 20k (and 30k, after the last evaluation), RDE+SAC's two members in turn every 5k.
+# T_reset 10000 gradient steps: SR+SAC resets at 10k, 20k (and 30k, after the last evaluation), RDE+SAC's every 5k.
 STUDY_RESET=10000
 if [[ " $PARTS " == *" study "* ]]; then
   # shellcheck disable=SC2086  # SEEDS is a list

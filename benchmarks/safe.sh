@@ -1,13 +1,8 @@
 #!/usr/bin/env bash
-# The safe part of the mini-reproduction (Sec. 5, Fig. 6): WCSAC, SR+WCSAC and RDE+WCSAC on Safety Gym's
-# PointGoal1 (Safety-Gymnasium's SafetyPointGoal1-v0, on the safety stack: bash setup_safety.sh), 3 seeds, at
-# RR 1, with resets far more frequent than Table 9's and smaller networks: once as WCSAC's code runs it (part
-# mini, about 55 minutes on 2 CPU cores: 3264 s on 2026-12-14 with the multiplier of that day), and one 200k-step
-# run each of WCSAC and RDE+WCSAC (part long,
-# about 40 and 65 minutes on one core). Then report.py (on the main stack, which has matplotlib) writes docs/safe/:
-# test return, test cost with the cost limit, cumulative training cost with the limit's allowance, the critic's
-# error beside lambda, resets marked (Fig. 6's rows); docs/safe/long/ for the long runs.
-#
+# The safe part of the mini-reproduction (Sec. 5, Fig. 6): WCSAC, SR+WCSAC and RDE+WCSAC on SafetyPointGoal1-v0
+# (the safety stack: bash setup_safety.sh), 3 seeds, RR 1, with resets far more frequent than Table 9's and smaller
+# networks, in two parts (below): mini about 55 minutes on 2 CPU cores (3264 s on 2026-12-14 with the multiplier of
+# that day), long about 40 and 65 minutes on one core. Then report.py writes docs/safe/ (Fig. 6's rows) and long/.
 #   bash benchmarks/safe.sh                              # runs under runs/safe, report into docs/safe
 #   PARTS=mini SEEDS="1" bash benchmarks/safe.sh         # one part, one seed: a quick look
 # Runs already complete are skipped (sweep.py), so an interrupted reproduction continues where it stopped.
