@@ -1,21 +1,18 @@
 """RDE+WCSAC: Reset with Deep Ensemble agents on top of Worst-Case SAC, for safe RL.
 
-Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep
-Ensemble Agents", NeurIPS 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC plus a Gaussian
-safety critic whose CVaR, Eq. 1, is kept under a cost limit by a Lagrange multiplier) share one replay
-buffer, are reset one at a time (Sec. 3.1) and are composed into the single agent that acts by
-p_safe = kappa * p_select + (1 - kappa) * p_select^c (Eq. 2 on the oldest member's reward Q, Eq. 3 on
-its CVaR). Algorithm 1 is the training loop in `main`. The paper's tasks (Safety Gym's PointGoal1,
-PointButton1, CarGoal1) need Safety-Gymnasium, in its own Python 3.10 environment (bash setup_safety.sh).
+Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents",
+NeurIPS 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC plus a Gaussian safety critic whose CVaR, Eq. 1,
+is kept under a cost limit by a Lagrange multiplier) share one replay buffer, are reset one at a time (Sec. 3.1) and
+act as one agent by p_safe = kappa * p_select + (1 - kappa) * p_select^c (Eq. 2 on the oldest member's reward Q,
+Eq. 3 on its CVaR). Algorithm 1 is the training loop in `main`. The paper's tasks need bash setup_safety.sh first:
 
-    python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC (N=2)
-    python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
-    python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1 --reset-interval 0   # WCSAC
+    .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC
+    .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
+    .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1 --reset-interval 0   # WCSAC
 """
 import argparse
 import contextlib
 import csv
-import ctypes
 import difflib
 import fcntl
 import io
@@ -34,73 +31,95 @@ with contextlib.redirect_stderr(io.StringIO()):  # on the safety stack gymnasium
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
+from torch.optim.adam import adam  # torch.optim.Adam's functional form
+from tqdm import tqdm
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
+# ------------------------------------------------------------------ the command line's pieces, the same in every script
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def usage_error(message):  # bad input found after parsing (a run folder, a checkpoint): as argparse's
+    Parser(prog=os.path.basename(__file__)).error(message)
+
+
+def number(kind=float, low=-math.inf, high=math.inf, above=False):
+    """argparse type of a finite number in [low, high] (above low with `above`), written as the paper's tables write
+    it (1e6, 1_000_000) or as a fraction (a replay ratio of 1/3); a count (kind int) must be whole."""
+    def parse(text):
+        try:
+            value = Fraction(text)
+            if low <= value <= high and not (above and value == low) and (kind is float or value.denominator == 1):
+                return kind(value)
+        except (ValueError, ZeroDivisionError, OverflowError):
+            pass
+        bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
+        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number "
+                                         f"{' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
+    return parse
+
+
+def method_name(base, num_members, reset_interval):  # Sec. 4.1's X, SR+X, RDE+X as flags; Sec. 4.3's ablation
+    if num_members == 1:
+        return f"SR+{base}" if reset_interval > 0 else base
+    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
+
+
+def did_you_mean(name, candidates):
+    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
+    return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
 def arguments():
-    """Every flag with its default, Table 9's unless the help says otherwise; parse_args checks them."""
+    """Every flag with its default (Table 9's unless the help says otherwise) and, in its type, the values it takes."""
     p = Parser(prog="rde_wcsac.py", description=__doc__.split("\n\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    on_off = argparse.BooleanOptionalAction
+    on_off, count, positive = argparse.BooleanOptionalAction, number(int, 0), number(float, 0, above=True)
     g = p.add_argument_group("experiment").add_argument
-    g("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0",
-      help=f"a Safety-Gymnasium id (the paper's: {', '.join(PAPER_TASKS)}; needs the safety stack), a built-in "
-           f"speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a continuous gymnasium id (cost 0)")
+    g("--env", "--env-id", dest="env", default="SafetyPointGoal1-v0", help=f"a Safety-Gymnasium id (Fig. 6: "
+      f"{', '.join(PAPER_TASKS)}), a speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a gymnasium id (cost 0)")
     g("--exp-name", default="rde_wcsac", help="name used in the default run folder")
-    g("--seed", type=integer, default=1, help="seed of python, numpy, torch and the environment")
+    g("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of python, numpy, torch and the environment")
     g("--cuda", action=on_off, default=True, help="use CUDA if available")
     g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
-    g("--total-timesteps", type=integer, default=2_000_000, help="environment steps (Table 9: 100 epochs of 20000)")
-    g = p.add_argument_group("SAC (defaults: Table 9)").add_argument
-    g("--learning-starts", type=integer, default=500, help="initial steps of uniform random actions")
-    g("--batch-size", type=integer, default=256, help="minibatch size")
-    g("--buffer-size", type=integer, default=1_000_000, help="replay buffer capacity")
-    g("--gamma", type=float, default=0.99, help="discount factor")
-    g("--tau", type=float, default=0.005, help="target smoothing, applied every gradient step")
-    g("--lr", type=float, default=1e-3, help="Adam learning rate of every network and temperature")
-    g("--hidden-size", type=integer, default=256, help="units of each of the 2 hidden layers")
-    g("--alpha-init", type=float, default=1.0, help="initial entropy temperature")
-    g("--entropy-constraint", type=float, default=-1.0,
-      help="target entropy per action dimension (WCSAC's code: target = this * dim(A))")
+    g("--total-timesteps", type=number(int, 1), default=2_000_000, help="env steps (Table 9: 100 epochs of 20000)")
     g = p.add_argument_group("WCSAC (defaults: Table 9)").add_argument
-    g("--cost-limit", type=float, default=25.0, help="cost limit per episode (Table 9: safety constraint)")
-    g("--risk-level", type=float, default=0.5, help="alpha_risk of the CVaR in Eq. 1, in (0, 1]")
-    g("--lambda-init", type=float, default=math.log(2),
-      help="initial Lagrange multiplier lambda = softplus(raw) > 0 (WCSAC's code: softplus(0) = ln 2)")
-    g("--lambda-lr", type=float, default=None,
-      help="Adam learning rate of the multiplier; None: 50 x --lr (WCSAC's command line: lr * lr_s, lr_s 50)")
-    g("--damping", type=float, default=10.0, help="the actor's penalty is (lambda - damping * mean(d - CVaR)) * "
-      "CVaR (WCSAC's command line: damp_s 10)")
+    g("--learning-starts", type=count, default=500, help="initial steps of uniform random actions")
+    g("--batch-size", type=number(int, 1), default=256, help="minibatch size")
+    g("--buffer-size", type=number(int, 1), default=1_000_000, help="replay buffer capacity")
+    g("--gamma", type=number(float, 0, 1), default=0.99, help="discount factor")
+    g("--tau", type=number(float, 0, 1, above=True), default=0.005, help="target smoothing, every gradient step")
+    g("--lr", type=positive, default=1e-3, help="Adam learning rate of every network and temperature")
+    g("--hidden-size", type=number(int, 1), default=256, help="units of each of the 2 hidden layers")
+    g("--alpha-init", type=positive, default=1.0, help="initial entropy temperature")
+    g("--entropy-constraint", type=number(), default=-1.0, help="target entropy per action dimension (WCSAC's code)")
+    g("--cost-limit", type=number(float, 0), default=25.0, help="cost limit per episode (Table 9: safety constraint)")
+    g("--risk-level", type=number(float, 0, 1, above=True), default=0.5, help="alpha_risk of the CVaR in Eq. 1")
+    g("--lambda-init", type=positive, default=math.log(2), help="initial Lagrange multiplier (WCSAC's softplus(0))")
+    g("--lambda-lr", type=positive, help="the multiplier's Adam learning rate; None: 50 x --lr (WCSAC's lr_s 50)")
+    g("--damping", type=number(), default=10.0, help="WCSAC's damp_s: penalty (lambda - damp_s mean(d - CVaR)) CVaR")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
-    g("--num-members", type=integer, default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
-    g("--replay-ratio", type=ratio, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
-    g("--reset-interval", type=integer, default=400_000,
-      help="T_reset in gradient steps of one member; resets are T_reset/(N*RR) env steps apart; 0 = never")
-    g("--beta", type=float, default=50.0, help="action-select coefficient of Eq. 2 and Eq. 3")
-    # The paper does not give kappa. 0.5 weighs return and cost alike: where both critics prefer the
-    # same proposal it is taken almost surely (beta = 50), where they disagree it is a fair coin.
-    g("--kappa", type=float, default=0.5,
-      help="mixing coefficient of p_safe (Sec. 5): 1 = reward only (Eq. 2), 0 = cost only (Eq. 3)")
+    g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
+    g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
+    g("--reset-interval", type=count, default=400_000, help="T_reset, gradient steps of one member; 0 = never")
+    g("--beta", type=number(), default=50.0, help="action-select coefficient of Eq. 2 and Eq. 3")
+    g("--kappa", type=number(float, 0, 1), default=0.5, help="p_safe's mix (Sec. 5 gives none): 1 = Eq. 2, 0 = Eq. 3")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours, but the evaluation's epoch)").add_argument
-    g("--eval-interval", type=integer, default=20_000, help="environment steps between evaluations (Table 9: epoch)")
-    g("--eval-episodes", type=integer, default=5, help="episodes per evaluation")
+    g("--eval-interval", type=number(int, 1), default=20_000, help="env steps between evaluations (Table 9: epoch)")
+    g("--eval-episodes", type=number(int, 1), default=5, help="episodes per evaluation")
     g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
     g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
     g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
-    g("--threads", type=integer, default=0, help="torch's CPU threads; 0: as many as the cores other processes "
-      "leave free, checked at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
+    g("--threads", type=count, default=0, help="torch's CPU threads; 0: the cores other processes leave free")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
-    g("--checkpoint-interval", type=integer, default=100_000,
-      help="env steps between checkpoints, each written at the next episode end; 0 = none")
-    g("--checkpoint-buffer", choices=["yes", "no"], default="yes",
-      help="keep the replay buffer in checkpoints ('no': a resumed run refills an empty buffer, which changes "
-           "the algorithm)")
-    g("--resume", metavar="RUN_DIR", default=None,
-      help="continue the run in RUN_DIR from its checkpoint with its config.json (only --cuda and --progress-bar "
-           "may differ)")
+    g("--checkpoint-interval", type=count, default=100_000, help="env steps per checkpoint (at episode ends); 0: none")
+    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="'no': a resumed run's buffer starts empty")
+    g("--resume", metavar="RUN_DIR", help="continue RUN_DIR's run, its own flags but --cuda, --progress-bar")
     return p
 
 
@@ -138,7 +157,6 @@ def forward_mlp(layers, x, member=None):
     return output(x, member)
 
 
-LOG_STD_MIN, LOG_STD_MAX = -5, 2
 VAR_MIN, VAR_MAX = 1e-8, 1e8  # WCSAC's bounds on the variance of the discounted cost
 
 
@@ -150,21 +168,18 @@ def cvar_weight(risk_level):
 
 
 class Ensemble(nn.Module):
-    """N WCSAC agents: tanh-Gaussian actors, twin reward critics with targets, safety critics (WCSAC's two nets,
-    the mean Q_c and the variance V_c of the discounted cost, stacked as the twins are) with targets, entropy
-    temperatures and Lagrange multipliers lambda = softplus(raw), the raw value trained, as in WCSAC's code."""
+    """N WCSAC agents: tanh-Gaussian actors, twin reward critics, safety critics (WCSAC's nets of the discounted cost's
+    mean Q_c and variance V_c, stacked as twins), their targets, temperatures, multipliers lambda = softplus(raw)."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
                  risk_level):
         super().__init__()
         self.num_members, self.alpha_init = num_members, alpha_init
-        self.lambda_init = math.log(math.expm1(lambda_init))  # the raw value
-        self.cvar_weight = cvar_weight(risk_level)
+        self.lambda_init, self.cvar_weight = math.log(math.expm1(lambda_init)), cvar_weight(risk_level)  # raw
+        sizes = [obs_dim + act_dim, hidden, hidden, 1]
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
-        self.critic = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])  # twins: dim 1
-        self.critic_target = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])
-        self.safety = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])  # dim 1: Q_c, V_c
-        self.safety_target = mlp((num_members, 2), [obs_dim + act_dim, hidden, hidden, 1])
+        self.critic, self.critic_target = mlp((num_members, 2), sizes), mlp((num_members, 2), sizes)  # twins: dim 1
+        self.safety, self.safety_target = mlp((num_members, 2), sizes), mlp((num_members, 2), sizes)  # Q_c, V_c
         self.critic_target.requires_grad_(False)
         self.safety_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.empty(num_members))
@@ -184,19 +199,17 @@ class Ensemble(nn.Module):
         self.log_alpha[k] = math.log(self.alpha_init)
         self.lagrange[k] = self.lambda_init
 
-    def multiplier(self):
-        """The Lagrange multipliers lambda [N] = softplus(raw)."""
-        return F.softplus(self.lagrange)
+    def multiplier(self):  # the Lagrange multipliers lambda [N]
+        return nn.functional.softplus(self.lagrange)
 
     def target_pairs(self):
         return zip([*self.critic_target.parameters(), *self.safety_target.parameters()],
                    [*self.critic.parameters(), *self.safety.parameters()])
 
     def act(self, obs, generator=None):
-        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A].
-        The noise comes from `generator` (default: torch's global one)."""
+        """obs [B, obs] -> sampled actions [N, B, A], their log-probs [N, B], mean actions [N, B, A]."""
         mean, log_std = forward_mlp(self.actor, obs).chunk(2, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        log_std = -5 + 0.5 * (2 - -5) * (torch.tanh(log_std) + 1)  # squashed into [-5, 2], as CleanRL's SAC
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         x = mean + log_std.exp() * noise
         y = torch.tanh(x)
@@ -207,13 +220,12 @@ class Ensemble(nn.Module):
 
     @staticmethod
     def pairs(obs, action):
-        """The critics' input from obs [B, obs] and actions [B, A] or [N, B, A] (one per member, then
-        [N, 1, B, in]: both twins see the member's own actions)."""
+        """The critics' input from obs [B, obs] and actions [B, A] or [N, B, A] ([N, 1, B, in]: twins share them)."""
         x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
         return x.unsqueeze(1) if x.dim() == 3 else x
 
     def q(self, obs, action, target=False, member=None):
-        """Twin Q-values [N, 2, B]; with `member`, only that member's critic scores actions [B, A]: [2, B]."""
+        """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A]; `member`: its alone, [2, B]."""
         return forward_mlp(self.critic_target if target else self.critic, self.pairs(obs, action), member).squeeze(-1)
 
     def qc(self, obs, action, target=False, member=None):
@@ -221,7 +233,7 @@ class Ensemble(nn.Module):
         out = forward_mlp(self.safety_target if target else self.safety, self.pairs(obs, action), member)
         mean, var = out.squeeze(-1).unbind(-2)
         # WCSAC clamps softplus(.) to [1e-8, 1e8]; adding the floor instead keeps the gradient alive below it.
-        return mean, (F.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
+        return mean, (nn.functional.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
 
     def cvar(self, obs, action, member=None):
         """CVaR_alpha_risk of Eq. 1: Q_c + pdf(Phi^-1(alpha_risk)) / alpha_risk * sqrt(V_c)."""
@@ -234,69 +246,48 @@ class Ensemble(nn.Module):
             target.lerp_(source, tau)
 
 
-class EnsembleAdam(torch.optim.Optimizer):
+class EnsembleAdam:
     """torch.optim.Adam over parameters whose dim 0 is the member, with a step count per member of every parameter,
-    so that `reset_member` can make one member's state (in all or some parameters) a fresh Adam's. The parameters,
-    their gradients and the state live in flat tensors, each parameter's a view of them; a step is one call of
-    torch's fused Adam kernel (torch.optim.Adam(fused=True)'s) over a block per (parameter, member), each block
-    with its own step count. Build it once the parameters are on their device; its zero_grad zeroes the gradients
-    in place (they stay views)."""
-    STATE = ["exp_avg", "exp_avg_sq"]
+    so that `reset_member` can give one member (in all parameters or some) a fresh Adam's state. A step is one call
+    of torch's fused Adam (its public functional form) over every member's slice of every parameter and gradient:
+    views made once, as the gradients are kept (zero_grad zeroes them) and a load copies into the state."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
-        super().__init__(params, dict(lr=lr, betas=betas, eps=eps))
-        self.flatten()
+        self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
+        for p in self.params:
+            p.grad = torch.zeros_like(p)
+        self.state = {p: dict(step=torch.zeros(p.shape[0], device=p.device),  # float32 counts, as torch's Adam
+                              exp_avg=torch.zeros_like(p), exp_avg_sq=torch.zeros_like(p)) for p in self.params}
+        def views(tensors):  # member k of parameter j
+            return [t for x in tensors for t in x.unbind(0)]
+        self.slices = [views(self.params), views(p.grad for p in self.params),
+                       *[views(self.state[p][key] for p in self.params) for key in ("step", "exp_avg", "exp_avg_sq")]]
 
-    @torch.no_grad()
-    def flatten(self):
-        (group,) = self.param_groups
-        params, N = group["params"], group["params"][0].shape[0]
-        self.flat = {"param": torch.cat([p.flatten() for p in params])}
-        self.flat.update({key: torch.zeros_like(self.flat["param"]) for key in ["grad", *self.STATE]})
-        self.flat["step"] = torch.zeros(len(params), N, device=params[0].device)  # float32, as torch's Adam counts
-        views = {key: [v.view_as(p) for v, p in zip(value.split([p.numel() for p in params]), params)]
-                 for key, value in self.flat.items() if key != "step"}
-        views["step"] = list(self.flat["step"])
-        self.grads, self.views = views["grad"], []  # self.views: each parameter's state, load_state_dict's target
-        for j, p in enumerate(params):
-            p.data, p.grad = views["param"][j], views["grad"][j]
-            self.views.append({key: views[key][j] for key in ["step", *self.STATE]})
-            self.state[p] = dict(self.views[j])
-        # Block j * N + k: member k of parameter j, a view of the flat tensors (the fused kernel takes tensor lists).
-        self.blocks = {key: [b for v in value for b in v.unbind(0)] for key, value in views.items()}
-
-    def zero_grad(self, set_to_none=True):
-        """All gradients to 0 in one op; they stay attached, as views of the flat gradient, whatever set_to_none."""
-        self.flat["grad"].zero_()
-        for p, g in zip(self.param_groups[0]["params"], self.grads):
-            p.grad = g
+    def zero_grad(self):
+        for p in self.params:
+            p.grad.zero_()
 
     @torch.no_grad()
     def step(self):
-        (group,), b = self.param_groups, self.blocks
-        (beta1, beta2), lr, eps = group["betas"], group["lr"], group["eps"]
-        self.flat["step"] += 1
-        torch._fused_adam_(b["param"], b["grad"], b["exp_avg"], b["exp_avg_sq"], [], b["step"], amsgrad=False,
-                           lr=lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps, maximize=False)
-
-    step.hooked = True  # keeps torch from wrapping step() in profiler hooks: 0.1 ms a call on a CPU, unused here
+        param, grad, step, exp_avg, exp_avg_sq = self.slices
+        adam(param, grad, exp_avg, exp_avg_sq, [], step, fused=True, amsgrad=False, beta1=self.betas[0],
+             beta2=self.betas[1], lr=self.lr, weight_decay=0.0, eps=self.eps, maximize=False)
 
     @torch.no_grad()
     def reset_member(self, k, params=None):
         """Member k's state in `params` (default: all) becomes a fresh Adam's: moments and step count 0."""
-        for p in self.state if params is None else params:
+        for p in self.params if params is None else params:
             for value in self.state[p].values():
                 value[k] = 0
 
+    def state_dict(self):
+        return [self.state[p] for p in self.params]
+
     @torch.no_grad()
-    def load_state_dict(self, state_dict):
-        """torch's, then the loaded state copied into the flat tensors (torch's load makes new ones). The bias
-        corrections that states saved on 2026-12-16 also hold are left out: the kernel takes them from the counts."""
-        super().load_state_dict(state_dict)
-        for p, views in zip(self.param_groups[0]["params"], self.views):
-            loaded, self.state[p] = self.state[p], dict(views)
-            for key, value in views.items():
-                value.copy_(loaded[key])
+    def load_state_dict(self, saved):  # in place, on the parameters' device: the step's views stay valid
+        for p, state in zip(self.params, saved, strict=True):
+            for key, value in self.state[p].items():
+                value.copy_(state[key])
 
 
 def make_optimizers(ens, lr, lambda_lr):
@@ -306,8 +297,7 @@ def make_optimizers(ens, lr, lambda_lr):
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer: one row per transition (obs, action, reward, cost, next_obs, terminated), kept on
-# the training device, so that sampling a minibatch costs no host-device copy.
+# Replay buffer: a row per transition (obs, action, reward, cost, next_obs, terminated), on the training device.
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, 1, obs_dim, 1]
@@ -329,38 +319,27 @@ class ReplayBuffer:
 # RDE: the schedule of Alg. 1, the selection of Eq. 2 and Eq. 3 and the reset of one member (Sec. 3,
 # Sec. 5). Pure functions of their arguments; rde_sac.py and rde_dqn.py carry the same copies.
 def selection_probs(q_values, beta):
-    """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|).
-
-    Departs from the printed temperature alpha = beta / max Q, under which Q / alpha = Q * max Q / beta:
-    that scales with Q (the opposite of its stated purpose), sharpens as beta shrinks, flips sign
-    when max Q < 0 and divides by zero at beta = 0. Dividing by max|Q| (the absolute value is Eq. 3's)
-    makes p_select invariant to the scale of Q, uniform at beta = 0, sharper as beta grows,
-    order-preserving for any sign of Q, and finite for any finite Q (the logits lie in [-|beta|, |beta|]).
-    """
+    """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|). Departs from the printed
+    temperature beta / max Q, which scales with Q, flips sign when max Q < 0 and divides by zero at beta = 0
+    (docs/departures.md); over max|Q| (Eq. 3's absolute value) it is scale-free, order-preserving and finite."""
     scale = q_values.abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(q_values.dtype).tiny)
     return torch.softmax(beta * (q_values / scale), dim=-1)
 
 
 def safe_selection_probs(q_values, cvar_values, beta, kappa):
-    """p_safe of Sec. 5: kappa * p_select (Eq. 2 on Q) + (1 - kappa) * p_select^c, where p_select^c of Eq. 3
-    takes the scale-free temperature of selection_probs: softmax(-beta * C / max|C|) = selection_probs(-C),
-    the lowest CVaR the most likely. (Eq. 3 prints alpha_c = beta / max|C|, the slip of Eq. 2's alpha.)
-    A convex mixture of two distributions, it inherits their scale invariance, uniformity at beta = 0
-    and finiteness; both sum to 1, so it does."""
+    """p_safe of Sec. 5: kappa * p_select (Eq. 2 on Q) + (1 - kappa) * p_select^c, p_select^c of Eq. 3 with Eq. 2's
+    scale-free temperature (Eq. 3 prints alpha_c = beta / max|C|, Eq. 2's slip): selection_probs(-C), the lowest CVaR
+    the most likely. A convex mixture of two distributions: scale-free, uniform at beta = 0 and finite as they are."""
     return kappa * selection_probs(q_values, beta) + (1 - kappa) * selection_probs(-cvar_values, beta)
 
 
 def exact_ratio(replay_ratio):
-    """The replay ratio as an exact fraction: 0.3333333333333333 (1/3) is 1/3, so that 3e5 env steps owe
-    exactly 1e5 gradient steps and a reset due at 6e5 falls at 600000. A Fraction is returned as it is."""
-    if isinstance(replay_ratio, Fraction):
-        return replay_ratio
+    """The replay ratio as an exact fraction (0.3333333333333333 is 1/3): 3e5 env steps owe exactly 1e5 updates."""
     return Fraction(replay_ratio).limit_denominator(10**6)
 
 
 def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1).
-    In integers (floor division), which a loop asking at every step can afford; Fraction arithmetic it cannot."""
+    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1), in integers."""
     rr = exact_ratio(replay_ratio)
     return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
 
@@ -375,14 +354,12 @@ def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
 
 
 def oldest_member(num_resets, num_members):
-    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N.
-    Before any reset every member is as old as the others; p_select is then uniform."""
+    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N."""
     return num_resets % num_members
 
 
 def reset_member(ens, optimizers, k):
-    """Alg. 1, 'Reset theta_k': member k becomes as freshly built, networks, safety critic, targets, temperature,
-    multiplier and optimizer state (Adam's moments and step count) included; no other member changes."""
+    """Alg. 1, 'Reset theta_k': member k as freshly built (networks, targets, temperature, multiplier, Adam's state)."""
     ens.init_member(k)
     for opt in optimizers.values():
         opt.reset_member(k)
@@ -390,9 +367,8 @@ def reset_member(ens, optimizers, k):
 
 @torch.no_grad()
 def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, generator=None):
-    """Alg. 1 with Sec. 5's selection: every member proposes a_t^i; the oldest member's critics score
-    each proposal (min of its reward twins, its CVaR); one is sampled with p_safe, uniform before the
-    first reset. Returns the action [A] and the chosen member [1], both on the device."""
+    """Alg. 1 with Sec. 5's selection: every member proposes a_t^i, the oldest member's critics score them (min of its
+    twins, its CVaR), one is drawn with p_safe, uniform before the first reset. Returns action [A], member [1]."""
     sampled, _, mean = ens.act(obs.unsqueeze(0), generator)
     proposals = (mean if deterministic else sampled).squeeze(1)  # [N, A]
     if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
@@ -413,9 +389,8 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, gen
 # WCSAC's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N').
 # Every loss is [N] (one per member); shapes are [N, B] throughout, never [B, B].
 def cost_budget(cost_limit, gamma, episode_length):
-    """Per-step discounted budget d of WCSAC's code (from Safety Starter Agents' SAC-Lagrangian):
-    d = cost_limit * (1 - gamma^T) / (1 - gamma) / T, the discounted sum of the episode's limit spread
-    evenly over its T steps; d = cost_limit at gamma = 1."""
+    """Per-step discounted budget d of WCSAC's code (from Safety Starter Agents' SAC-Lagrangian): the episode's limit
+    spread evenly over its T steps, d = cost_limit * (1 - gamma^T) / (1 - gamma) / T (cost_limit at gamma = 1)."""
     discounted_steps = episode_length if gamma == 1 else (1 - gamma ** episode_length) / (1 - gamma)
     return cost_limit * discounted_steps / episode_length
 
@@ -432,9 +407,8 @@ def cost_targets(cost, next_qc, next_vc, qc, gamma, not_done):
 
 
 def gaussian_w2(mean, var, target_mean, target_var):
-    """Squared 2-Wasserstein distance between N(mean, var) and N(target_mean, target_var):
-    (m - m')^2 + v + v' - 2 sqrt(v v') = (m - m')^2 + (sqrt v - sqrt v')^2 (the second form is >= 0
-    in floating point too). WCSAC's loss is half of it; the 1/2 is dropped as for the reward critics."""
+    """Squared 2-Wasserstein distance of N(m, v) and N(m', v'): (m - m')^2 + v + v' - 2 sqrt(v v') = (m - m')^2 +
+    (sqrt v - sqrt v')^2, >= 0 in floating point too. WCSAC's loss is half of it (1/2 dropped, as for Q)."""
     return (mean - target_mean).pow(2) + (var.sqrt() - target_var.sqrt()).pow(2)
 
 
@@ -457,8 +431,8 @@ def critic_loss(ens, batch, gamma):
 
 
 def actor_alpha_loss(ens, obs, target_entropy, damp=0.0):
-    """WCSAC's actor: max Q + entropy - (lambda - damp) * CVaR(s, pi(s)), damp [N] the damping term of WCSAC's code
-    (it weakens the penalty while the buffer's CVaR is under budget, strengthens it over); SAC's temperature."""
+    """WCSAC's actor: max Q + entropy - (lambda - damp) CVaR(s, pi(s)), damp [N] the damping term of its code (a weaker
+    penalty while the buffer's CVaR is under budget, a stronger one over); SAC's temperature."""
     action, log_prob, _ = ens.act(obs)
     ens.critic.requires_grad_(False)  # the actor loss trains the actor only
     ens.safety.requires_grad_(False)
@@ -473,15 +447,13 @@ def actor_alpha_loss(ens, obs, target_entropy, damp=0.0):
 
 
 def lambda_loss(ens, cvar, budget):
-    """WCSAC's multiplier loss lambda * (d - CVaR(s, a)) on the buffer's (s, a): descending it raises lambda
-    while the CVaR exceeds the per-step budget d and lowers it while under."""
+    """WCSAC's multiplier loss lambda * (d - CVaR(s, a)) on the buffer's (s, a): lambda rises while CVaR exceeds d."""
     return (ens.multiplier().unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
 
 
 def multiplier_step(ens, optimizer, cvar, budget):
-    """One Adam step of the multipliers on lambda_loss, through softplus as in WCSAC's code (under budget raw drifts
-    down without bound, and lambda then takes long to come back: docs/departures.md)."""
-    optimizer.zero_grad(set_to_none=True)
+    """One Adam step of the multipliers on lambda_loss, through softplus as in WCSAC's code (docs/departures.md)."""
+    optimizer.zero_grad()
     lambda_loss(ens, cvar, budget).sum().backward()
     optimizer.step()
 
@@ -492,15 +464,15 @@ STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  
 def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, damping=0.0):
     """One gradient step of every member. Returns detached per-member STATS [6, N] (no host sync)."""
     qf_loss, qf_value, qc_loss, cvar = critic_loss(ens, batch, gamma)
-    optimizers["critic"].zero_grad(set_to_none=True)
-    optimizers["safety"].zero_grad(set_to_none=True)
+    optimizers["critic"].zero_grad()
+    optimizers["safety"].zero_grad()
     (qf_loss.sum() + qc_loss.sum()).backward()
     optimizers["critic"].step()
     optimizers["safety"].step()
     damp = damping * (budget - cvar).mean(dim=-1)  # [N]: WCSAC's damp_s * mean(d - CVaR) on the buffer's (s, a)
     actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy, damp)
-    optimizers["actor"].zero_grad(set_to_none=True)
-    optimizers["alpha"].zero_grad(set_to_none=True)
+    optimizers["actor"].zero_grad()
+    optimizers["alpha"].zero_grad()
     (actor_loss.sum() + alpha_loss.sum()).backward()
     optimizers["actor"].step()
     optimizers["alpha"].step()
@@ -511,13 +483,11 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, dam
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, beta, kappa, gamma, num_resets, device, seed, global_step):
-    """The composite agent with mean actions, proposals sampled from p_safe as in training. Its random
-    draws come from a generator of its own, seeded by (seed, step), so that how often and how long one
-    evaluates never changes the training run. Returns the evaluation row, with the safety critics' error
-    where it steers the multiplier: the discounted cost met from each episode's first state and action
-    against the critics' Q_c and CVaR there (means over members and episodes; ours, not the paper's)."""
+    """The composite agent with mean actions, chosen with p_safe as in training; its draws come from a generator of
+    its own, seeded by (seed, step), so that evaluating never changes the training run. Returns the evaluation row,
+    with the discounted cost met from each episode's first (s, a) beside the critics' Q_c and CVaR there (ours)."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
-    returns, costs, met, critic_qc, critic_cvar = [], [], [], [], []
+    rows = []  # per episode: return, cost, discounted cost, the critics' Q_c and CVaR at its first (s, a)
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
         done, ret, cost, discounted, t = False, 0.0, 0.0, 0.0, 0
@@ -525,19 +495,17 @@ def evaluate(ens, env, episodes, beta, kappa, gamma, num_resets, device, seed, g
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
             action, _ = composite_action(ens, obs_t, beta, kappa, num_resets, deterministic=True, generator=generator)
             if t == 0:
-                critic_qc.append(ens.qc(obs_t[None], action[None])[0].mean().item())
-                critic_cvar.append(ens.cvar(obs_t[None], action[None]).mean().item())
+                first = obs_t[None], action[None]
+                critics = ens.qc(*first)[0].mean().item(), ens.cvar(*first).mean().item()
             obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
             c = float(info.get("cost", 0.0))
             ret, cost, discounted = ret + float(reward), cost + c, discounted + gamma ** t * c
             t, done = t + 1, terminated or truncated
-        returns.append(ret)
-        costs.append(cost)
-        met.append(discounted)
-    return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-            "cost_mean": float(np.mean(costs)), "cost_std": float(np.std(costs)),
-            "discounted_cost": float(np.mean(met)), "critic_qc": float(np.mean(critic_qc)),
-            "critic_cvar": float(np.mean(critic_cvar))}
+        rows.append((ret, cost, discounted, *critics))
+    ret, cost, met, qc, cvar = zip(*rows)
+    return {"return_mean": float(np.mean(ret)), "return_std": float(np.std(ret)), "cost_mean": float(np.mean(cost)),
+            "cost_std": float(np.std(cost)), "discounted_cost": float(np.mean(met)), "critic_qc": float(np.mean(qc)),
+            "critic_cvar": float(np.mean(cvar))}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -552,10 +520,6 @@ def main(argv=None):
     env, eval_env = make_env(args.env_id), make_env(args.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     N, rr = args.num_members, exact_ratio(args.replay_ratio)
-    # T of the budget conversion: the time limit (1000 in Safety Gym and the MuJoCo tasks).
-    args.episode_length = (env.spec.max_episode_steps if env.spec else None) or 1000
-    args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
-    args.target_entropy = args.entropy_constraint * act_dim  # Table 9's -1 per action dimension, as WCSAC's code
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
                    args.alpha_init, args.lambda_init, args.risk_level).to(device)
@@ -565,27 +529,23 @@ def main(argv=None):
     loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
                            ep_cost=0.0, cumulative_cost=0.0, stats_sum=torch.zeros(len(STATS), N, device=device),
                            stats_count=0, chosen_counts=torch.zeros(N, dtype=torch.long, device=device),
-                           checkpointed_at=0, rows={"progress": 0, "evals": 0, "resets": 0})
+                           checkpointed_at=0, log_bytes={"progress": 0, "evals": 0, "resets": 0})
     if args.resume:  # before anything is written: a checkpoint that cannot be used leaves the folder as it was
-        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb,
-                               args.checkpoint_interval, loop)
+        loop = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"), ens, optimizers, rb, loop)
     log = RunLog(args, device, loop, {
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
-                     "episodic_length", "SPS", *STATS, "oldest", *[f"alpha_{k}" for k in range(N)],
-                     *[f"lambda_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
-        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std", "discounted_cost",
-                  "critic_qc", "critic_cvar"],
-        "resets": ["global_step", "grad_step", "member"]},
+                     "episodic_length", "SPS", *STATS, "oldest",
+                     *[f"{name}_{k}" for name in ("alpha", "lambda", "p_select") for k in range(N)]],
+        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std", "discounted_cost", "critic_qc",
+                  "critic_cvar"], "resets": ["global_step", "grad_step", "member"]},
         STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
-               f"budget d={args.cost_budget:.4f}/step, device={device}",
-        "--total-timesteps 200000 --reset-interval 40000")
+               f"budget d={args.cost_budget:.4f}/step, device={device}")
     checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
     try:
         reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
         while loop.global_step < args.total_timesteps:
-            loop.global_step += 1
-            t = loop.global_step
+            t = loop.global_step = loop.global_step + 1
             # Alg. 1: a_t^i ~ pi_i(.|s_t) for every member; sample a_t with p_safe (Sec. 5).
             if t <= args.learning_starts:
                 action = np.random.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
@@ -608,10 +568,9 @@ def main(argv=None):
                                                args.target_entropy, args.cost_budget, args.damping)
                 loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
             if terminated or truncated:
-                alpha, lam = ens.log_alpha.detach().exp().tolist(), ens.multiplier().detach().tolist()
-                log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost,
-                                   **{f"alpha_{k}": a for k, a in enumerate(alpha)},
-                                   **{f"lambda_{k}": v for k, v in enumerate(lam)}})
+                per_member = {"alpha": ens.log_alpha.detach().exp(), "lambda": ens.multiplier().detach()}
+                log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost, **{
+                    f"{name}_{k}": v for name, values in per_member.items() for k, v in enumerate(values.tolist())}})
                 loop.episode, loop.ep_cost = loop.episode + 1, 0.0
                 obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
             # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
@@ -628,14 +587,14 @@ def main(argv=None):
             if t == args.total_timesteps and args.save_model:
                 save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
             reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
-            log.step(loop)
+            log.bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
         sys.exit(130)
     finally:
         log.close()
-    env.close()
-    eval_env.close()
+        env.close()
+        eval_env.close()
     return log.run_dir
 
 
@@ -645,53 +604,39 @@ def reset_due(ens, optimizers, loop, reset_interval, rr, log):
         k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
         reset_member(ens, optimizers, k)
         loop.num_resets += 1
-        log.reset(loop, k)
+        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
+                  f"reset member {k}")
 
 
 # ---------------------------------------------------------------------------------------------
 # The edges: arguments, environments, the run folder, logs and checkpoints.
 def parse_args(argv=None):
-    """The command line (or, with --resume, the run's config.json), every value checked: one line, exit 2."""
-    p = arguments()
+    """The command line (--resume: the run's own), checked flag by flag in `arguments`; then the task, T and dim(A)."""
+    p, argv = arguments(), sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(argv)
     if args.resume:
-        args = resumed(p, args, "rde_wcsac")
-    for name in ["total_timesteps", "batch_size", "buffer_size", "hidden_size", "num_members", "eval_interval",
-                 "eval_episodes"]:
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.replay_ratio > 0:
-        p.error(f"--replay-ratio must be > 0, got {args.replay_ratio}")
-    if args.reset_interval < 0 or args.learning_starts < 0 or args.checkpoint_interval < 0:
-        p.error("--reset-interval, --learning-starts and --checkpoint-interval must be >= 0")
-    if not (0 <= args.gamma <= 1 and 0 < args.tau <= 1 and 0 < args.alpha_init < math.inf):
-        p.error("need 0 <= --gamma <= 1, 0 < --tau <= 1 and --alpha-init > 0")
+        return resumed(p, args, "rde_wcsac", parse_args)
+    args.argv, args.script, args.env_id = argv, "rde_wcsac", resolve_env_id(args.env, p.error)
+    try:
+        probe = make_env(args.env_id)
+    except Exception as e:  # e.g. an optional dependency of that environment is missing
+        p.error(f"cannot make {args.env}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
+    space, spec = probe.action_space, probe.spec
+    probe.close()
+    if not isinstance(space, gym.spaces.Box):
+        p.error(f"{args.env} has no continuous action space; SAC needs one")
+    args.episode_length = (spec.max_episode_steps if spec else None) or 1000  # T of cost_budget: the time limit
+    args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
+    args.target_entropy = args.entropy_constraint * space.shape[0]  # Table 9's -1 per action dimension, as WCSAC's
     args.lambda_lr = 50 * args.lr if args.lambda_lr is None else args.lambda_lr  # WCSAC's command line: lr_s 50
-    if not (0 < args.lr < math.inf and 0 < args.lambda_lr < math.inf and math.isfinite(args.beta)):
-        p.error(f"--lr and --lambda-lr must be > 0 (finite, as --beta), got {args.lr}, {args.lambda_lr}, {args.beta}")
-    if not (0 < args.risk_level <= 1 and 0 <= args.kappa <= 1):
-        p.error(f"need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got {args.risk_level} and {args.kappa}")
-    if not (0 <= args.cost_limit < math.inf and 0 < args.lambda_init < math.inf and math.isfinite(args.damping)):
-        p.error("need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and --damping")
-    if args.threads < 0:
-        p.error(f"--threads must be >= 0, got {args.threads}")
-    if not 0 <= args.seed < 2**32:
-        p.error(f"--seed must lie in [0, 2**32), got {args.seed}")
-    args.env_id = resolve_env_id(args.env, p.error)
-    args.script, args.method = "rde_wcsac", method_name("WCSAC", args.num_members, args.reset_interval)
-    if args.tensorboard:
-        try:
-            import torch.utils.tensorboard  # noqa: F401
-        except ImportError:
-            p.error("--tensorboard needs the tensorboard package: pip install tensorboard")
+    if not math.isfinite(args.lambda_lr):
+        p.error(f"--lambda-lr: 50 x --lr is {args.lambda_lr}; give a finite --lambda-lr")
+    args.method = method_name("WCSAC", args.num_members, args.reset_interval)
     return args
 
 
-# The paper's tasks are Safety Gym's (Sec. 5, Table 9), as Safety-Gymnasium ids, made with safety_gymnasium.make
-# (gym.make's checker rejects their 6-tuple step). The package pins gymnasium 0.28.1 and mujoco 2.3.3 and needs
-# Python 3.10: it lives in an environment of its own (setup_safety.sh). Built in for the main stack, and named so
-# that no Safety-Gymnasium id can mean them: speed-limit tasks on gymnasium's MuJoCo tasks (cost 1 in a step whose
-# speed exceeds the threshold of Safety-Gymnasium's velocity task). Every step reports info["cost"].
+# The paper's tasks are Safety Gym's (Sec. 5), made by safety_gymnasium.make on the safety stack (gym.make's checker
+# rejects their 6-value step); built in for the main stack, speed-limit tasks. Every step reports info["cost"].
 PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
 # Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
 SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"
@@ -701,13 +646,12 @@ SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnas
     "HalfCheetahSpeedLimit": ("HalfCheetah", 3.2096, "forward"), "HopperSpeedLimit": ("Hopper", 0.7402, "forward"),
     "Walker2dSpeedLimit": ("Walker2d", 2.3415, "forward"), "AntSpeedLimit": ("Ant", 2.6222, "planar"),
     "PendulumSpeedLimit": ("Pendulum", 4.0, "angular")}  # Pendulum: ours, a quick test task
-RENAMED = {f"Safety{task}Velocity": f"{task}SpeedLimit" for task in ["HalfCheetah", "Hopper", "Walker2d", "Ant",
-                                                                      "Pendulum"]}  # the built-in tasks' old names
+RENAMED = {f"Safety{name.removesuffix('SpeedLimit')}Velocity": name for name in SPEED_LIMIT_TASKS}  # their old names
 
 
 def velocity_cost(kind, threshold, obs, info):
-    """1.0 in a step whose speed exceeds the threshold, else 0.0: the forward velocity (signed, as
-    Safety-Gymnasium's: running backwards costs nothing), Ant's planar speed, Pendulum's |theta_dot|."""
+    """1.0 in a step faster than the threshold: forward velocity (backwards is free, as in Safety-Gymnasium), Ant's
+    planar speed, Pendulum's |theta_dot|; else 0.0."""
     if kind == "forward":
         speed = info["x_velocity"]
     elif kind == "planar":
@@ -736,40 +680,27 @@ class SafetyGymnasiumStep(gym.Wrapper):
 
 
 def resolve_env_id(name, error):
-    """What make_env takes: a speed-limit task's name, 'safety_gymnasium:<id>' for a Safety-Gymnasium task, or a
-    gymnasium id with continuous actions; anything else is one line through `error`."""
-    if name in SPEED_LIMIT_TASKS:
-        return name
+    """What make_env takes: a speed-limit task, 'safety_gymnasium:<id>' or a gymnasium id; else one line (`error`)."""
     try:
-        import safety_gymnasium
+        import safety_gymnasium  # noqa: F401
         from safety_gymnasium.utils.registration import safe_registry
     except ImportError:
         safe_registry = None  # the main stack
-    if safe_registry is not None and name in safe_registry:
-        env, kind = safety_gymnasium.make(name), "safety_gymnasium:"
-    elif name.startswith("Safety") and safe_registry is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
-        error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10, gymnasium 0.28.1): "
-              f"bash setup_safety.sh, then run with .venv-safety/bin/python; built in here: "
-              f"{', '.join(SPEED_LIMIT_TASKS)}")
-    elif name in gym.registry and not name.startswith("Safety"):
-        try:
-            env, kind = gym.make(name), ""
-        except Exception as e:  # e.g. an optional dependency of that environment is missing
-            error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-    elif name in RENAMED:
+    if name in SPEED_LIMIT_TASKS or (name in gym.registry and not name.startswith("Safety")):
+        return name
+    if name in (safe_registry or []):
+        return "safety_gymnasium:" + name
+    if safe_registry is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
+        error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10): bash setup_safety.sh, "
+              f"then run with .venv-safety/bin/python; built in here: {', '.join(SPEED_LIMIT_TASKS)}")
+    if name in RENAMED:
         error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
               f"{name}-v1) can be taken for it")
-    else:
-        known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe_registry or []),
-                 *(i for i in gym.registry if not i.startswith("Safety"))]
-        error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
-              f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
-              f"gymnasium id with continuous actions")
-    space = env.action_space
-    env.close()
-    if not isinstance(space, gym.spaces.Box):
-        error(f"{name} has no continuous action space; SAC needs one")
-    return kind + name
+    known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe_registry or []),
+             *(i for i in gym.registry if not i.startswith("Safety"))]
+    error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
+          f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
+          f"gymnasium id with continuous actions")
 
 
 def make_env(env_id):
@@ -786,14 +717,13 @@ def make_env(env_id):
 
 
 def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    """An episode's environment seed from (run seed, 0 training / 1 evaluation, index...): a resumed run meets the
+    uninterrupted run's episodes."""
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
 def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
-    """The whole run state, written to a temporary file and renamed: the previous checkpoint stays whole until
-    this one is."""
+    """The whole run state, written to a temporary file and renamed: the previous one stays whole until this is."""
     state = {"script": "rde_wcsac", "num_members": ens.num_members, "ensemble": ens.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
@@ -807,10 +737,9 @@ def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
     os.replace(path + ".tmp", path)
 
 
-def load_checkpoint(path, ens, optimizers, rb, checkpoint_interval, fresh):
-    """Restore a checkpoint into freshly built objects; returns the loop state. Exits with one line
-    if the file is missing, truncated, corrupt, or from another script or ensemble size."""
-    state = read_checkpoint(path, "rde_wcsac", ens.num_members, checkpoint_interval)
+def load_checkpoint(path, ens, optimizers, rb, fresh):
+    """Restore a checkpoint into freshly built objects; returns the loop state, or exits with one line."""
+    state = read_checkpoint(path, "rde_wcsac", ens.num_members)
     if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
         usage_error(f"{path} was written by another version of rde_wcsac.py (its loop state differs); resume it "
                     f"with that version")
@@ -838,90 +767,51 @@ def save_model(path, ens, args):
 
 
 # ----------------------------------------------------------------------------- the same in every script
-class Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump, exit status 2 (argparse's)
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def usage_error(message):
-    """Bad input found after parsing (a run folder, a checkpoint): one line and exit status 2, as argparse's."""
-    Parser(prog=os.path.basename(__file__)).error(message)
-
-
-def integer(text):
-    """argparse type of a count, written 1000000, 1_000_000 or 1e6 (as the paper's tables write it)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid count: '{text}'") from None
-    if not value.is_integer():
-        raise argparse.ArgumentTypeError(f"not a whole number: '{text}'")
-    return int(value)
-
-
-def ratio(text):
-    """argparse type of the replay ratio: a decimal (0.5) or a fraction (1/3)."""
-    try:
-        return float(Fraction(text))
-    except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"invalid ratio: '{text}'") from None
-
-
-def method_name(base, num_members, reset_interval):
-    """Sec. 4.1's methods as flag settings: X (one member, no resets), SR+X (one member, resets), RDE+X
-    (N members, resets); N members without resets is the ablation of Sec. 4.3, 'RDE+X (no reset)'."""
-    if num_members == 1:
-        return f"SR+{base}" if reset_interval > 0 else base
-    return f"RDE+{base}" if reset_interval > 0 else f"RDE+{base} (no reset)"
-
-
-def did_you_mean(name, candidates):
-    """' (did you mean A, B?)' with the closest of the candidates, or '' when none is close."""
-    close = difflib.get_close_matches(name, list(dict.fromkeys(candidates)), n=3, cutoff=0.75)
-    return f" (did you mean {', '.join(close)}?)" if close else ""
-
-
-def resumed(p, args, script):
-    """--resume: the run's own config.json; flags added since the run was started take their defaults, and only
-    --cuda and --progress-bar come from the command line."""
+def resumed(p, args, script, parse_args):
+    """--resume RUN_DIR: the run's own command line (config.json's argv) parsed again, every check included, with
+    --cuda and --progress-bar from today's. Refused in one line: other flags today, a run recorded without its command
+    line, and one whose command line now gives values other than config.json's (a default changed since)."""
+    defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
+    today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
+    if today:
+        fail(f"a run goes on with its own settings: leave out --{', --'.join(today).replace('_', '-')}")
     try:
         with open(os.path.join(args.resume, "config.json")) as f:
             config = json.load(f)
     except (OSError, ValueError) as e:
-        p.error(f"--resume {args.resume}: cannot read its config.json ({type(e).__name__})")
+        fail(f"cannot read its config.json ({type(e).__name__})")
     if not isinstance(config, dict) or config.get("script") != script:
-        p.error(f"--resume {args.resume}: not a run of {script}.py")
-    defaults = vars(p.parse_args([]))
-    for key in ["env", "seed", "total_timesteps", "num_members", "replay_ratio", "reset_interval"]:  # every run's
-        if key not in config:
-            p.error(f"--resume {args.resume}: its config.json lacks '{key}'; a default would change the run")
-    for action in p._actions:  # every value as its flag would take it
-        value, fits = config.get(action.dest), True
-        if value is None or action.dest == "help":
-            continue
-        if isinstance(action.default, bool) or action.type is None:  # an untyped flag may be resolved to a number
-            fits = isinstance(value, bool) if isinstance(action.default, bool) else type(value) in (str, int, float)
-        else:
-            try:
-                fits = not isinstance(value, bool) and action.type(str(value)) == value
-            except (argparse.ArgumentTypeError, ValueError):
-                fits = False
-        if not fits or (action.choices and value not in action.choices):
-            p.error(f"--resume {args.resume}: its config.json gives {action.dest} as {value!r}, which "
-                    f"{action.option_strings[0]} does not take")
-    values = {**defaults, **config}
-    values.update(resume=args.resume, cuda=args.cuda, progress_bar=args.progress_bar)
-    values.pop("device", None)
-    return argparse.Namespace(**values)
+        fail(f"not a run of {script}.py")
+    if not isinstance(config.get("argv"), list) or not all(isinstance(a, str) for a in config["argv"]):
+        fail(f"its config.json holds no command line (an older {script}.py's run)")
+    run = vars(parse_args(config["argv"]))
+    changed = [f"{k} {run.get(k, 'unknown')!r} (config.json: {config.get(k, 'unknown')!r})" for k in
+               sorted({*config, *run} - {"device", "cuda", "progress_bar"}) if run.get(k, "?") != config.get(k, "?")]
+    if changed:
+        fail(f"its command line now gives {', '.join(changed)}; resume it with the {script}.py that started it")
+    return argparse.Namespace(**{**run, "resume": args.resume, "cuda": args.cuda, "progress_bar": args.progress_bar})
 
 
 RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
 
 
+def read_checkpoint(path, script, num_members):
+    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
+    except FileNotFoundError:
+        usage_error(f"{os.path.dirname(path)} has no checkpoint to resume from: the first is written at the first "
+                    f"episode end after --checkpoint-interval steps (0: none)")
+    except Exception as e:
+        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
+        usage_error(f"{path} was not written by {script}.py with --num-members {num_members}")
+    return state
+
+
 def claim_run_dir(args, device):
-    """The run folder, locked for this process (a lock the system drops when the process ends, however it ends).
-    A new run never takes a folder holding another run's logs (one line) unless --overwrite, which removes them;
-    then config.json is written. Returns the folder and its lock."""
+    """The run folder, locked until this process ends, however it ends. A new run refuses one holding another run's
+    logs unless --overwrite (which removes them), then writes config.json. Returns folder and lock."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -932,98 +822,70 @@ def claim_run_dir(args, device):
         usage_error(f"{run_dir} is in use by another run that is still going")
     except OSError as e:
         usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
+    found = [] if args.resume else sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events."))
+    if found and not args.overwrite:
+        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, --resume "
+                    f"{run_dir} to continue that run, or --overwrite to replace it")
+    for f in found:
+        os.remove(os.path.join(run_dir, f))
     if not args.resume:
-        found = sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events.out.tfevents."))
-        if found and not args.overwrite:
-            usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, "
-                        f"--resume {run_dir} to continue that run, or --overwrite to replace it")
-        for f in found:
-            os.remove(os.path.join(run_dir, f))
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
     return run_dir, lock
 
 
-def read_checkpoint(path, script, num_members, checkpoint_interval):
-    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
-    except FileNotFoundError:
-        run_dir = os.path.dirname(path)
-        usage_error(f"{run_dir} has no checkpoint to resume from: it was run with --checkpoint-interval 0"
-                    if checkpoint_interval == 0 else
-                    f"{run_dir} has no checkpoint yet: the first is written at the first episode end after step "
-                    f"{checkpoint_interval} (--checkpoint-interval), which the run did not reach; start it again")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
-    if not isinstance(state, dict) or state.get("script") != script:
-        usage_error(f"{path} was not written by {script}.py")
-    if state["num_members"] != num_members:
-        usage_error(f"{path} holds {state['num_members']} members, the run's config {num_members}")
-    return state
-
-
 class RunLog:
-    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, every row
-    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines printed above it. On
-    --resume each CSV is cut, atomically, to the rows the checkpoint counts (loop.rows, kept here)."""
+    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, each row
+    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines above it. On --resume
+    every CSV is checked, then each is cut to the bytes the checkpoint counts (loop.log_bytes)."""
 
-    def __init__(self, args, device, loop, fields, stats, title, quick_run):
-        self.stats, self.quick_run, self.files, self.writers, self.tb = stats, quick_run, {}, {}, None
-        self.run_dir, self.lock = claim_run_dir(args, device)
-        paths, kept = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}, {}
+    def __init__(self, args, device, loop, fields, stats, title):
+        try:
+            tb = args.tensorboard and __import__("torch.utils.tensorboard", fromlist=["SummaryWriter"]).SummaryWriter
+        except ImportError:
+            usage_error("--tensorboard needs the tensorboard package: pip install tensorboard")
+        self.stats, (self.run_dir, self.lock) = stats, claim_run_dir(args, device)
+        paths = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}
         for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
-            try:
-                with open(path, newline="") as f:
-                    kept[name] = f.readlines()[:loop.rows[name] + 1]
-            except OSError as e:
-                usage_error(f"cannot read {path} ({e.strerror}): the run's logs are incomplete")
-            if len(kept[name]) < loop.rows[name] + 1 or not kept[name][-1].endswith("\n"):
-                usage_error(f"{path} holds fewer rows than its checkpoint counts ({loop.rows[name]}): it was cut or "
-                            f"replaced; start the run again in another folder")
-        for name, columns in fields.items():
-            path = paths[name]
+            if not os.path.isfile(path) or os.path.getsize(path) < loop.log_bytes[name]:
+                usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start the run "
+                            f"again in another folder")
+        self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
+        self.writers = {name: csv.DictWriter(f, fields[name], lineterminator="\n") for name, f in self.files.items()}
+        for name, f in self.files.items():
             if args.resume:
-                with open(path + ".tmp", "w", newline="") as f:
-                    f.writelines(kept[name])
-                os.replace(path + ".tmp", path)  # atomic: the whole log or the cut one, never half of it
-            self.files[name] = open(path, "a" if args.resume else "w", newline="")
-            self.writers[name] = csv.DictWriter(self.files[name], fieldnames=columns)
-            if not args.resume:
-                self.writers[name].writeheader()
-                self.files[name].flush()
-        if args.tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
+                f.truncate(loop.log_bytes[name])  # the rows written after the checkpoint go
+            else:
+                self.write(loop, name, None)
+        self.tb = tb and tb(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
         print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
               file=sys.stderr, flush=True)  # on its own line, before the bar
-        from tqdm import tqdm
         self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
                         unit="step", mininterval=1.0)
-        self.total, self.eval_seconds, self.first_update = args.total_timesteps, 0.0, None
-        self.cpu, self.threads = device.type == "cpu", Threads(args.threads)
-        keep_freed_memory()
-        self.last_row = (time.time(), loop.global_step, 0.0)  # (time, env step, eval seconds): SPS since then
+        omp = os.environ.get("OMP_NUM_THREADS", "")
+        fixed = args.threads or (int(omp) if omp.isdigit() else 0)  # else the count adapts: fit_threads
+        torch.set_num_threads(fixed or torch.get_num_threads())
+        self.seen = None if fixed or not os.path.exists("/proc/stat") else fit_threads()
+        self.last_row = [time.time(), loop.global_step]  # SPS since then; an evaluation moves the time on
 
-    def write(self, loop, name, row):
-        self.writers[name].writerow(row)
+    def write(self, loop, name, row, line=None):
+        """A row of log `name` (None: its header), its numbers to TensorBoard, and `line` printed above the bar."""
+        self.writers[name].writerow(row) if row else self.writers[name].writeheader()
         self.files[name].flush()
-        loop.rows[name] += 1
-        for key, value in row.items() if self.tb and name != "resets" else []:
+        loop.log_bytes[name] = self.files[name].tell()
+        for key, value in row.items() if row and self.tb and name != "resets" else []:
             if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
                 group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
                 self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
-
-    def rate(self, since, step):
-        """Env steps per second since `since` (time, env step, eval seconds), evaluation time left out."""
-        return (step - since[1]) / max(time.time() - since[0] - (self.eval_seconds - since[2]), 1e-9)
+        if line:
+            self.bar.write(f"step {loop.global_step}: {line}")
 
     def episode(self, loop, extra):
-        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen;
-        then the sums start again for the next one."""
-        counts, step = loop.chosen_counts.tolist(), loop.global_step
-        row = {"global_step": step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
-               "episodic_length": loop.ep_length, "SPS": round(self.rate(self.last_row, step), 1),
+        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen, env
+        steps per second since the last row; then the sums start again for the next episode."""
+        counts, (start, step), now = loop.chosen_counts.tolist(), self.last_row, time.time()
+        row = {"global_step": loop.global_step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
+               "episodic_length": loop.ep_length, "SPS": round((loop.global_step - step) / max(now - start, 1e-9), 1),
                "oldest": oldest_member(loop.num_resets, len(counts)), **extra,
                **{f"p_select_{k}": c / sum(counts) if sum(counts) else "" for k, c in enumerate(counts)}}
         means = (loop.stats_sum / loop.stats_count).tolist() if loop.stats_count else []  # [stats, N]
@@ -1034,99 +896,44 @@ class RunLog:
             row[name] = sum(values) / len(values)
         self.write(loop, "progress", row)
         self.bar.set_postfix(ret=f"{loop.ep_return:.1f}", resets=loop.num_resets, refresh=False)
-        self.last_row = (time.time(), step, self.eval_seconds)
-        self.threads.fit()
+        self.last_row, self.seen = [now, loop.global_step], self.seen and fit_threads(self.seen)
         loop.stats_sum.zero_()
         loop.chosen_counts.zero_()
         loop.stats_count, loop.ep_return, loop.ep_length = 0, 0.0, 0
 
-    def stop(self, loop, what):
-        """A value that is not finite ends the run: one line, exit status 1; its logs and last checkpoint stay."""
+    def evaluation(self, loop, row, seconds):
+        self.last_row[0] += seconds  # SPS counts training time only
+        self.write(loop, "evals", {"global_step": loop.global_step, **row},
+                   "eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
+
+    def stop(self, loop, what):  # a value that is not finite: one line, exit status 1, logs and checkpoint kept
         self.bar.close()
         sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
                  f"and its last checkpoint are kept in {self.run_dir}")
 
-    def evaluation(self, loop, row, seconds):
-        self.write(loop, "evals", {"global_step": loop.global_step, **row})
-        self.eval_seconds += seconds
-        self.bar.write(f"step {loop.global_step}: eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
-
-    def reset(self, loop, member):
-        self.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": member})
-        self.bar.write(f"step {loop.global_step}: reset member {member}")
-
-    def step(self, loop):
-        """The bar moves on; 100 env steps after this process's first update, what the rest of the run costs (paper
-        scale on a CPU takes weeks, benchmarks/throughput.py times Table 4's step: then it says what to do)."""
-        self.bar.update(1)
-        if self.first_update is None and loop.grad_step:
-            self.first_update = (time.time(), loop.global_step, self.eval_seconds)
-        elif self.first_update and loop.global_step == self.first_update[1] + 100:
-            rate, left = self.rate(self.first_update, loop.global_step), self.total - loop.global_step
-            hint = f"; paper scale needs a GPU (--cuda), or a quick CPU run: {self.quick_run}"
-            self.bar.write(f"{rate:.1f} env steps/s after the first updates: the remaining {left} steps take about "
-                           f"{left / rate / 3600:.1f} h" + (hint if left / rate > 86400 and self.cpu else ""))
-
     def close(self):
         os.close(self.lock)
-        self.bar.close()
-        for f in self.files.values():
+        for f in [self.bar, *self.files.values(), *([self.tb] if self.tb else [])]:
             f.close()
-        if self.tb:
-            self.tb.close()
 
 
-def keep_freed_memory():
-    """glibc hands a freed block over 128 KiB back to the system, and the next update takes it again at a page fault
-    per 4 KiB: half a million faults in a 2,200-step MiniGrid run at N = 2, a tenth of its time (docs/speed.md).
-    Kept instead: blocks under 32 MiB come from the heap, whose free top goes back only past 256 MiB. Linux (glibc)
-    only; True where it was set."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(None)
-        return libc.mallopt(-3, 32 << 20) == 1 and libc.mallopt(-1, 256 << 20) == 1  # M_MMAP_, M_TRIM_THRESHOLD
-    except (OSError, AttributeError):  # a libc without mallopt
-        return False
+CORES = torch.get_num_threads()  # torch's own count, one per core, read at import: the most a run takes
 
 
-class Threads:
-    """torch's CPU threads, as many as the cores other processes leave free: /proc/stat's busy ticks since the last
-    look, less this process's own CPU time (at most torch's default). One thread per core, torch's way, spins waiting
-    for a core another busy process holds: 11x slower beside one on 2 cores (docs/speed.md). The count does not
-    change a run's numbers (the same logs with 1 and 2 threads). --threads N or OMP_NUM_THREADS fix it instead."""
-
-    DEFAULT = torch.get_num_threads()  # torch's own count, read at import: a run may have changed it since
-
-    def __init__(self, threads):
-        env = os.environ.get("OMP_NUM_THREADS", "")
-        self.fixed, self.cores, self.last = threads or (int(env) if env.isdigit() else 0), self.DEFAULT, None
-        torch.set_num_threads(self.fixed or self.cores)
-        if not self.fixed and os.path.exists("/proc/stat"):
-            self.last = self.read()
-            time.sleep(0.5)
-            self.fit()
-
-    @staticmethod
-    def read():
-        with open("/proc/stat") as f:
-            ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
-        return sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])  # ticks, idle ticks, own CPU seconds
-
-    def fit(self):
-        if self.last is None:
-            return
-        now = self.read()
-        total, idle, own = (a - b for a, b in zip(now, self.last))
-        hz = os.sysconf("SC_CLK_TCK")
-        seconds = total / hz / (os.cpu_count() or 1)  # wall time since the last look
-        if seconds < 0.5:  # a few clock ticks tell nothing: the next look is longer
-            return
-        self.last = now
-        others = ((total - idle) / hz - own) / seconds  # cores that other processes keep busy
-        # One thread too many spins against the busy process and starves it (which hides it); one too few costs at
-        # most 1.5x: a process keeping over a quarter of a core busy costs a thread.
-        torch.set_num_threads(max(1, min(self.cores, self.cores - math.ceil(others - 0.25))))
+def fit_threads(seen=None):
+    """torch's CPU threads, the cores that /proc/stat's busy ticks since the look `seen`, less this process's own time,
+    leave free (torch's one per core spins against a busy process: 11x slower beside one, docs/speed.md). A run starts
+    on one thread, so that runs started together do not each see idle cores. Returns this look, for the next."""
+    with open("/proc/stat") as f:
+        ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+    now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
+    total, idle, own = (a - b for a, b in zip(now, seen or now))
+    wall = total / hz / (os.cpu_count() or 1)  # seconds since the last look
+    if seen and wall < 0.5:  # a few clock ticks tell nothing: the next look is longer
+        return seen
+    others = ((total - idle) / hz - own) / wall if seen else CORES  # cores that other processes keep busy
+    torch.set_num_threads(max(1, min(CORES, CORES - math.ceil(others - 0.25))))
+    return now
 
 
 if __name__ == "__main__":

@@ -469,7 +469,8 @@ def test_the_papers_task_is_the_default_and_the_defaults_are_table_9s(without_sa
     args = vars(R.parse_args(["--env", "PendulumSpeedLimit"]))
     # Table 9's, and where it is silent WCSAC's command line: the multiplier at lr * lr_s (50), damp_s 10
     table_9 = dict(total_timesteps=2_000_000, lr=1e-3, lambda_lr=5e-2, damping=10.0, batch_size=256,
-                   learning_starts=500, hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0, buffer_size=1_000_000, tau=0.005,
+                   learning_starts=500, hidden_size=256, alpha_init=1.0, entropy_constraint=-1.0,
+                   buffer_size=1_000_000, tau=0.005,
                    cost_limit=25.0, risk_level=0.5, num_members=2, reset_interval=400_000, beta=50.0, gamma=0.99,
                    eval_interval=20_000)
     assert {k: args[k] for k in table_9} == table_9
@@ -618,26 +619,36 @@ def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_ep
 @pytest.mark.parametrize("flags, message", [
     (["--env", "no-such-task"], "unknown environment 'no-such-task'"),
     (["--env", "CartPole-v1"], "no continuous action space"),
-    (["--replay-ratio", "0"], "--replay-ratio must be > 0"),
-    (["--num-members", "0"], "--num-members must be >= 1"),
-    (["--reset-interval", "-5"], "must be >= 0"),
-    (["--risk-level", "0"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.0 and 0.5"),
-    (["--risk-level", "1.5"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 1.5 and 0.5"),
-    (["--kappa", "1.2"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and 1.2"),
-    (["--kappa", "-0.1"], "need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and -0.1"),
-    (["--cost-limit", "-1"], "--cost-limit >= 0"),
-    (["--lambda-init", "-1"], "--lambda-init > 0"),
-    (["--lambda-lr", "0"], "--lambda-lr must be > 0"),
-    (["--cost-limit", "inf"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
-    (["--lambda-init", "inf"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
-    (["--damping", "nan"], "need finite --cost-limit >= 0, --lambda-init > 0 (softplus never reaches 0) and"),
-    (["--lambda-init", "0"], "--lambda-init > 0 (softplus never reaches 0)"),
-    (["--lr", "inf"], "--lr and --lambda-lr must be > 0"),
-    (["--beta", "nan"], "--lr and --lambda-lr must be > 0 (finite, as --beta)"),
-    (["--seed", "-1"], "--seed must lie in [0, 2**32)"),
-    (["--seed", "1e12"], "--seed must lie in [0, 2**32)"),
-    (["--batch-size", "x"], "invalid count: 'x'"),
-    (["--batch-size", "2.5"], "not a whole number: '2.5'"),
+    (["--replay-ratio", "0"], "argument --replay-ratio: need a finite number > 0, got '0'"),
+    (["--num-members", "0"], "argument --num-members: need a whole number >= 1, got '0'"),
+    (["--reset-interval", "-5"], "argument --reset-interval: need a whole number >= 0, got '-5'"),
+    (["--learning-starts", "-1"], "argument --learning-starts: need a whole number >= 0, got '-1'"),
+    (["--checkpoint-interval", "-1"], "argument --checkpoint-interval: need a whole number >= 0, got '-1'"),
+    (["--total-timesteps", "0"], "argument --total-timesteps: need a whole number >= 1, got '0'"),
+    (["--eval-episodes", "0"], "argument --eval-episodes: need a whole number >= 1, got '0'"),
+    (["--threads", "-1"], "argument --threads: need a whole number >= 0, got '-1'"),
+    (["--gamma", "1.5"], "argument --gamma: need a finite number >= 0 and <= 1, got '1.5'"),
+    (["--tau", "0"], "argument --tau: need a finite number > 0 and <= 1, got '0'"),
+    (["--alpha-init", "0"], "argument --alpha-init: need a finite number > 0, got '0'"),
+    (["--risk-level", "0"], "argument --risk-level: need a finite number > 0 and <= 1, got '0'"),
+    (["--risk-level", "1.5"], "argument --risk-level: need a finite number > 0 and <= 1, got '1.5'"),
+    (["--kappa", "1.2"], "argument --kappa: need a finite number >= 0 and <= 1, got '1.2'"),
+    (["--kappa", "-0.1"], "argument --kappa: need a finite number >= 0 and <= 1, got '-0.1'"),
+    (["--cost-limit", "-1"], "argument --cost-limit: need a finite number >= 0, got '-1'"),
+    (["--lambda-init", "-1"], "argument --lambda-init: need a finite number > 0, got '-1'"),
+    (["--lambda-init", "0"], "argument --lambda-init: need a finite number > 0, got '0'"),  # softplus never is 0
+    (["--lambda-lr", "0"], "argument --lambda-lr: need a finite number > 0, got '0'"),
+    (["--cost-limit", "inf"], "argument --cost-limit: need a finite number >= 0, got 'inf'"),
+    (["--lambda-init", "inf"], "argument --lambda-init: need a finite number > 0, got 'inf'"),
+    (["--damping", "nan"], "argument --damping: need a finite number, got 'nan'"),
+    (["--entropy-constraint", "nan"], "argument --entropy-constraint: need a finite number, got 'nan'"),
+    (["--lr", "inf"], "argument --lr: need a finite number > 0, got 'inf'"),
+    (["--env", "PendulumSpeedLimit", "--lr", "1e307"], "--lambda-lr: 50 x --lr is inf; give a finite --lambda-lr"),
+    (["--beta", "nan"], "argument --beta: need a finite number, got 'nan'"),
+    (["--seed", "-1"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '-1'"),
+    (["--seed", "1e12"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '1e12'"),
+    (["--batch-size", "x"], "argument --batch-size: need a whole number >= 1, got 'x'"),
+    (["--batch-size", "2.5"], "argument --batch-size: need a whole number >= 1, got '2.5'"),
 ])
 def test_bad_input_exits_with_one_line(flags, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -650,7 +661,7 @@ def test_bad_input_exits_with_one_line(flags, message, capsys):
 def test_bad_input_from_the_command_line_is_one_line_and_writes_nothing(tmp_path):
     r = run_cli("rde_wcsac", "--kappa", "2", cwd=tmp_path)
     assert r.returncode == 2
-    assert r.stderr.strip() == "rde_wcsac.py: error: need 0 < --risk-level <= 1 and 0 <= --kappa <= 1, got 0.5 and 2.0"
+    assert r.stderr.strip() == "rde_wcsac.py: error: argument --kappa: need a finite number >= 0 and <= 1, got '2'"
     r = run_cli("rde_wcsac", "--env", "HalfCheetahVelocity", cwd=tmp_path)
     assert r.returncode == 2 and "HalfCheetahSpeedLimit" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
