@@ -732,7 +732,7 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 def fit_threads(seen=None):
     """torch's CPU threads, the cores that /proc/stat's busy ticks since the look `seen`, less this process's own time,
-    leave free (torch's one per core spins against a busy process: 11x slower beside one, docs/speed.md). A run starts
+    leave free (torch's one per core spins against a busy process: docs/speed.md measures it). A run starts
     on one thread, so that runs started together do not each see idle cores. Returns this look, for the next."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...

@@ -7,6 +7,7 @@ import importlib.util
 import io
 import os
 import platform
+import re
 import statistics
 import subprocess
 import sys
@@ -42,6 +43,18 @@ def progress_sps(run_dir, learning_starts):
     if not rows:
         raise SystemExit(f"no episode ended after learning started in {run_dir}: run longer")
     return sum(n for n, _ in rows) / sum(n / sps for n, sps in rows)
+
+
+def cleanrl_sps(checkout, python, script, learning_starts, steps, env_id, *flags):
+    """Steps per second of CleanRL's own cleanrl/`script` (run by `python`) after learning starts: the steps between
+    its first and last SPS line then (each counts from its start, one every 100 steps) over the time between them."""
+    out = subprocess.run([python, os.path.join(checkout, "cleanrl", script), "--env-id", env_id, "--total-timesteps",
+                          str(learning_starts + steps + 1), "--learning-starts", str(learning_starts), "--no-cuda",
+                          *flags], cwd=tempfile.mkdtemp(prefix="cleanrl_"), env={**os.environ, "PYTHONPATH": checkout},
+                         capture_output=True, text=True, check=True).stdout
+    sps = [int(x) for x in re.findall(r"^SPS: (\d+)$", out, re.M)][-(steps // 100):]  # after learning starts
+    first, last = learning_starts + steps - 100 * (len(sps) - 1), learning_starts + steps
+    return (last - first) / (last / sps[-1] - first / sps[0])
 
 
 def script_from(folder, name):

@@ -19,7 +19,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_sac  # noqa: E402
 import rde_wcsac  # noqa: E402
-from common import machine_line, print_against, print_cost_table, rounds_table, script_from, script_sps  # noqa: E402
+from common import (cleanrl_sps, machine_line, print_against, print_cost_table, rounds_table, script_from,  # noqa: E402
+                    script_sps)
 from plain_loops import plain_sac  # noqa: E402
 
 # RR 1, no resets, 1000 random steps first, no evaluation but the last.
@@ -37,6 +38,8 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
     p.add_argument("--before", metavar="DIR", help="a checkout of an earlier commit (git worktree add DIR COMMIT): "
                    "its scripts run in the same rounds, in every table")
+    p.add_argument("--cleanrl", metavar="DIR", help="a CleanRL checkout: its sac_continuous_action.py beside")
+    p.add_argument("--cleanrl-python", default=sys.executable, help="the Python to run CleanRL with")
     args = p.parse_args(argv)
     before = {m: script_from(args.before, m.__name__) for m in (rde_sac, rde_wcsac)} if args.before else {}
     total = ["--total-timesteps", str(1000 + args.steps)]
@@ -45,13 +48,19 @@ def main(argv=None):
     def pendulum(name):
         if name == "plain":
             return plain_sac(steps=args.steps)
+        if name == "CleanRL":
+            return cleanrl_sps(args.cleanrl, args.cleanrl_python, "sac_continuous_action.py", 1000, args.steps,
+                               "Pendulum-v1", "--batch-size", "256")
         return script_sps(before[rde_sac] if name == "before" else rde_sac, PENDULUM + total, 1000)
-    sps = rounds_table(pendulum, ["plain", "rde_sac"] + (["before"] if before else []), args.rounds)
+    sps = rounds_table(pendulum, ["plain", "rde_sac", *(["before"] if before else []),
+                                  *(["CleanRL"] if args.cleanrl else [])], args.rounds)
     print(f"\n## N = 1 against a plain-torch SAC loop: Pendulum-v1, 2 x 256, batch 256, RR 1, {args.steps} steps "
           "(target >= 1)")
     print_against(sps, "rde_sac", "plain")
     if before:  # --before's rde_sac.py, in the same rounds
         print_against(sps, "rde_sac", "before")
+    if args.cleanrl:  # CleanRL's own SAC (its actor every second step, twice: the same updates per step)
+        print_against(sps, "rde_sac", "CleanRL")
     print(f"\n## N = 2 against N = 1 at 256 units, batch 256, RR 1, {args.steps} steps (target <= 1.3)")
     tasks = [(name, {"": m, **({"before": before[m]} if before else {})}, [*flags, *FLAGS, *total], 1000, True)
              for name, (m, flags) in COST.items()]

@@ -9,10 +9,7 @@ own (progress.csv, evaluation left out), after learning starts; settings alterna
 """
 import argparse
 import os
-import re
-import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -21,7 +18,8 @@ import torch
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path[:0] = [os.path.dirname(HERE), HERE]
 import rde_dqn as R  # noqa: E402
-from common import machine_line, print_against, print_cost_table, rounds_table, script_from, script_sps  # noqa: E402
+from common import (cleanrl_sps, machine_line, print_against, print_cost_table, rounds_table, script_from,  # noqa: E402
+                    script_sps)
 from plain_loops import plain_dqn  # noqa: E402
 
 FLAGS = ["--reset-interval", "0", "--eval-interval", "10000000"]  # RR 1, no resets, no evaluation but the last
@@ -52,20 +50,6 @@ def buffer_memory(n):
     return rss_mib() - before, held, n * 2 * 4 * 84 * 84 / 2**20, add_us
 
 
-def cleanrl_sps(checkout, python, steps, learning_starts=1000):
-    """Steps per second of CleanRL's dqn.py on CartPole-v1 at the plain loop's settings: the steps between its first
-    and last printed SPS line after learning starts (each counts from its start) over the time between them."""
-    out = subprocess.run([python, os.path.join(checkout, "cleanrl", "dqn.py"), "--env-id", "CartPole-v1",
-                          "--total-timesteps", str(learning_starts + steps + 1), "--learning-starts",
-                          str(learning_starts), "--batch-size", "128", "--train-frequency", "1",
-                          "--target-network-frequency", "500", "--buffer-size", "50000", "--no-cuda"],
-                         cwd=tempfile.mkdtemp(prefix="cleanrl_"), env={**os.environ, "PYTHONPATH": checkout},
-                         capture_output=True, text=True, check=True).stdout
-    sps = [int(x) for x in re.findall(r"^SPS: (\d+)$", out, re.M)]  # one at each step 1100, 1200, ... (of 100)
-    first, last = learning_starts + 100, learning_starts + 100 * len(sps)
-    return (last - first) / (last / sps[-1] - first / sps[0])
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=3000, help="CartPole steps after learning starts, per measurement")
@@ -73,10 +57,8 @@ def main(argv=None):
     p.add_argument("--rounds", type=int, default=3, help="rounds of the side-by-side measurements")
     p.add_argument("--cleanrl", metavar="DIR", help="a checkout of github.com/vwxyzjn/cleanrl: its dqn.py and the "
                    "plain loop doing its work (120-84 MLP, MSE loss, no clipping) join the CartPole rounds")
-    p.add_argument("--cleanrl-python", default=sys.executable,
-                   help="the Python that runs CleanRL's dqn.py (torch, gymnasium 0.29.1, tyro, tensorboard)")
-    p.add_argument("--before", metavar="DIR", help="a checkout of an earlier commit (git worktree add DIR COMMIT): "
-                   "its rde_dqn.py runs in the same rounds, in every table")
+    p.add_argument("--cleanrl-python", default=sys.executable, help="the Python to run CleanRL with")
+    p.add_argument("--before", metavar="DIR", help="an earlier commit's checkout: its rde_dqn.py runs beside")
     args = p.parse_args(argv)
     before = script_from(args.before, "rde_dqn") if args.before else None
     total = ["--total-timesteps", str(1000 + args.steps)]
@@ -88,7 +70,8 @@ def main(argv=None):
         if name == "plain (CleanRL's work)":
             return plain_dqn(steps=args.steps, hidden_sizes=(120, 84), huber=False, max_grad_norm=None)
         if name == "CleanRL":
-            return cleanrl_sps(args.cleanrl, args.cleanrl_python, args.steps)
+            return cleanrl_sps(args.cleanrl, args.cleanrl_python, "dqn.py", 1000, args.steps, "CartPole-v1",
+                               "--batch-size", "128", "--train-frequency", "1", "--target-network-frequency", "500")
         return script_sps(before if name == "before" else R, CARTPOLE + total, 1000)
     names = (["plain", "rde_dqn"] + (["before"] if before else [])
              + (["plain (CleanRL's work)", "CleanRL"] if args.cleanrl else []))

@@ -11,7 +11,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 os.environ.setdefault("MUJOCO_GL", "disable")
 # Tiny networks gain nothing from intra-op threads, and on shared cores threads oversubscribe badly. The scripts
-# read OMP_NUM_THREADS as a fixed count (their Threads), in this process and in the runs it starts.
+# read OMP_NUM_THREADS as a fixed count (RunLog, fit_threads), in this process and in the runs it starts.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 torch.set_num_threads(1)
 
