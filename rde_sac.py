@@ -739,7 +739,7 @@ def fit_threads(seen=None):
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
     total, idle, own = (a - b for a, b in zip(now, seen or now))
     wall = total / hz / (os.cpu_count() or 1)  # seconds since the last look
-    if seen and wall < 0.5:  # a few clock ticks tell nothing: the next look is longer
+    if seen and wall < 0.1:  # a few clock ticks tell nothing: the next look is longer
         return seen
     others = ((total - idle) / hz - own) / wall if seen else CORES  # cores that other processes keep busy
     torch.set_num_threads(max(1, min(CORES, CORES - math.ceil(others - 0.25))))

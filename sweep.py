@@ -301,6 +301,9 @@ def run_local(runs, workers):
           f"{len(todo)} to run, {workers} at a time", flush=True)
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))  # no oversubscription
+    # glibc keeps freed blocks under 32 MiB instead of faulting them back in at every update (docs/speed.md)
+    env.setdefault("MALLOC_MMAP_THRESHOLD_", "33554432")
+    env.setdefault("MALLOC_TRIM_THRESHOLD_", "268435456")
     lock, done, failed = threading.Lock(), [0], []
 
     def one(item):
@@ -351,7 +354,8 @@ def slurm_script(args, runs, python):
     if args.gpus:
         lines.append(f"#SBATCH --gpus={args.gpus}")
     lines += ["set -euo pipefail", f"cd {shlex.quote(os.getcwd())}",
-              'export OMP_NUM_THREADS="${SLURM_CPUS_PER_TASK:-1}"', "RUN_DIRS=("]
+              'export OMP_NUM_THREADS="${SLURM_CPUS_PER_TASK:-1}"',
+              "export MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=268435456", "RUN_DIRS=("]
     lines += [f"  {shlex.quote(folder)}" for folder, _ in runs] + [")", "COMMANDS=("]
     lines += [f"  {shlex.quote(shlex.join(argv))}" for _, argv in runs] + [")", "RESUME_COMMANDS=("]
     lines += [f"  {shlex.quote(shlex.join(resume_argv(folder, argv)))}" for folder, argv in runs] + [")"]

@@ -250,7 +250,7 @@ def test_the_files_a_run_owns_are_the_same_in_every_script():
 def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
     """fit_threads reads /proc/stat's busy ticks less this process's own CPU time: a run starts on one thread; then,
     on 4 cores, 4 threads when the others are idle, 3 beside one busy process, 1 (never 0) when all are taken, and a
-    look under half a second changes nothing."""
+    look under a tenth of a second changes nothing."""
     import os
     monkeypatch.setattr(os, "cpu_count", lambda: 4)
     monkeypatch.setattr(R, "CORES", 4)  # torch's default here: the cap
@@ -284,7 +284,7 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
         ticks.append((seen[0] + 400, seen[1] + 400 - round((others + own) * 100), seen[2] + own))
         seen = R.fit_threads(seen)
         assert set_to[-1] == expected, (others, own)
-    ticks.append((seen[0] + 40, seen[1], seen[2]))  # 0.1 s of wall time, all busy: too short a look to act on
+    ticks.append((seen[0] + 20, seen[1], seen[2]))  # 0.05 s of wall time, all busy: too short a look to act on
     assert R.fit_threads(seen) == seen and set_to[-1] == 1
 
 
