@@ -293,7 +293,8 @@ def test_slurm_script_is_valid_bash_with_the_resources_asked_for(tmp_path):
     assert subprocess.run(["bash", "-n", str(path)], capture_output=True).returncode == 0
     text = path.read_text()
     for line in ["#SBATCH --array=0-35%10", "#SBATCH --partition=gpu", "#SBATCH --time=12:00:00",
-                 "#SBATCH --cpus-per-task=4", "#SBATCH --gpus=1", "#SBATCH --mem=32G"]:
+                 "#SBATCH --cpus-per-task=4", "#SBATCH --gpus=1", "#SBATCH --mem=32G",
+                 "export MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=268435456"]:
         assert line in text.splitlines()
     assert text.startswith("#!/bin/bash\n")
     assert f"#SBATCH --output={tmp_path}/runs/slurm/rde-minigrid_%A_%a.out" in text.splitlines()
@@ -334,3 +335,20 @@ def test_slurm_script_without_an_array_index_stops_with_a_message(tmp_path):
     path, _ = slurm(tmp_path)
     r = run_task(path, None)
     assert r.returncode != 0 and "submit with sbatch" in r.stderr
+
+
+def test_runs_get_one_thread_per_worker_and_glibcs_thresholds_unless_the_user_set_them(tmp_path, monkeypatch):
+    """The scripts no longer call mallopt: sweep.py hands its runs glibc's thresholds through the environment
+    (docs/speed.md), and OMP_NUM_THREADS as cores over workers, each only where the user's environment has none."""
+    seen = []
+
+    def fake_run(argv, env=None, **kwargs):
+        seen.append(env)
+        return subprocess.CompletedProcess(argv, 1)
+    monkeypatch.setattr(SW.subprocess, "run", fake_run)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1")
+    assert SW.run_local([(str(tmp_path / "run"), ["python", "rde_sac.py"])], 1) == 1
+    assert seen[0]["MALLOC_MMAP_THRESHOLD_"] == "33554432" and seen[0]["MALLOC_TRIM_THRESHOLD_"] == "1"
+    assert seen[0]["OMP_NUM_THREADS"] == str(max(1, os.cpu_count() or 1))
