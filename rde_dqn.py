@@ -615,9 +615,9 @@ def number(kind=float, low=-math.inf, high=math.inf, above=False):
                 return kind(value)
         except (ValueError, ZeroDivisionError, OverflowError):
             pass
-        bounds = [f"{'>' if above else '>='} {low}"] * (low > -math.inf) + [f"<= {high}"] * (high < math.inf)
-        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number "
-                                         f"{' and '.join(bounds)}, got '{text}'".replace(" ,", ","))
+        bounds = [f" {'>' if above else '>='} {low}"] * (low > -math.inf) + [f" <= {high}"] * (high < math.inf)
+        raise argparse.ArgumentTypeError(f"need a {'whole' if kind is int else 'finite'} number"
+                                         f"{' and'.join(bounds)}, got '{text}'")
     return parse
 
 
