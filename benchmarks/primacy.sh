@@ -16,7 +16,7 @@ ROOT=${ROOT:-runs/primacy}
 OUT=${OUT:-docs/primacy}
 SEEDS=${SEEDS:-1 2 3}
 WORKERS=${WORKERS:-2}
-PARTS=${PARTS:-pilot study}
+PARTS=${PARTS:-pilot study measure2}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # one thread per run: WORKERS runs share the cores
 
 # DMC cheetah-run (a paper task, Table 5), 30k env steps, 1000 random steps first, an evaluation of 3 episodes every
@@ -58,5 +58,16 @@ if [[ " $PARTS " == *" study "* ]]; then
     "$PYTHON" report.py "$ROOT/study" --label-by prime_updates --normalise raw --score "$score" --window 4000 \
       --out "$OUT/$score" $([ "$score" = auc ] && echo --no-figures) || status=1
   done
+fi
+# The second study (2026-12-19): a task a CPU learns within a few thousand steps, with T_reset long enough for a
+# reset agent to relearn. Step 1 (measure2): unprimed SAC on Pendulum-v1 (seeds 101-104, used nowhere else), 64 units
+# and batch 128, 20k env steps, 1000 random first, 5 evaluation episodes every 500 steps; benchmarks/relearn.py reads
+# the gradient steps each run takes to reach 90% of its plateau. T_reset is set below to at least 3 times the
+# longest of them before any SR or RDE run.
+P2=(--total-timesteps 20000 --learning-starts 1000 --eval-interval 500 --eval-episodes 5 "${SMALL[@]}")
+if [[ " $PARTS " == *" measure2 "* ]]; then
+  "$PYTHON" sweep.py --suite dmc --envs Pendulum-v1 --methods X --replay-ratios 1 --seeds 101 102 103 104 \
+    --root "$ROOT/2/measure" --run --workers "$WORKERS" -- "${P2[@]}" || status=1
+  "$PYTHON" benchmarks/relearn.py "$ROOT"/2/measure/dmc/Pendulum-v1/SAC_rr1/seed* || status=1
 fi
 exit $status
