@@ -102,6 +102,12 @@ def arguments():
     g("--lambda-init", type=positive, default=math.log(2), help="initial Lagrange multiplier (WCSAC's softplus(0))")
     g("--lambda-lr", type=positive, help="the multiplier's Adam learning rate; None: 50 x --lr (WCSAC's lr_s 50)")
     g("--damping", type=number(), default=10.0, help="WCSAC's damp_s: penalty (lambda - damp_s mean(d - CVaR)) CVaR")
+    g("--cost-control", choices=COST_CONTROLS, default="wcsac", help="what holds the cost to the limit (not the "
+      "paper's but wcsac): wcsac, as WCSAC's code; clip: its penalty max(0, lambda - damp), never a reward for cost "
+      "(ours); ensemble: clip, on the members' largest CVaR (ours: RDE's members as a pessimistic estimate); pid: "
+      "lambda from a PID on the episodes' real cost, no damping (Stooke, Achiam, Abbeel, ICML 2020, Alg. 2)")
+    g("--pid-gains", type=number(float, 0), nargs=3, default=[0.1, 0.01, 0.0], metavar=("KP", "KI", "KD"),
+      help="--cost-control pid's gains, on the episode's cost minus --cost-limit (ours, untuned)")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
     g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
     g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
@@ -172,9 +178,9 @@ class Ensemble(nn.Module):
     mean Q_c and variance V_c, stacked as twins), their targets, temperatures, multipliers lambda = softplus(raw)."""
 
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
-                 risk_level):
+                 risk_level, cost_control="wcsac"):
         super().__init__()
-        self.num_members, self.alpha_init = num_members, alpha_init
+        self.num_members, self.alpha_init, self.cost_control = num_members, alpha_init, cost_control
         self.lambda_init, self.cvar_weight = math.log(math.expm1(lambda_init)), cvar_weight(risk_level)  # raw
         sizes = [obs_dim + act_dim, hidden, hidden, 1]
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
@@ -184,6 +190,7 @@ class Ensemble(nn.Module):
         self.safety_target.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.empty(num_members))
         self.lagrange = nn.Parameter(torch.empty(num_members))  # raw: lambda = softplus(raw)
+        self.register_buffer("pid", torch.zeros(3, num_members))  # --cost-control pid: I, last J_c, lambda
         self.register_buffer("action_scale", torch.as_tensor((action_high - action_low) / 2, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((action_high + action_low) / 2, dtype=torch.float32))
         for k in range(num_members):
@@ -198,9 +205,10 @@ class Ensemble(nn.Module):
             target[k] = source[k]
         self.log_alpha[k] = math.log(self.alpha_init)
         self.lagrange[k] = self.lambda_init
+        self.pid[0::2, k] = 0.0  # its PID's integral and lambda; the last episode's cost stays (the composite's)
 
     def multiplier(self):  # the Lagrange multipliers lambda [N]
-        return nn.functional.softplus(self.lagrange)
+        return self.pid[2] if self.cost_control == "pid" else nn.functional.softplus(self.lagrange)
 
     def target_pairs(self):
         return zip([*self.critic_target.parameters(), *self.safety_target.parameters()],
@@ -432,16 +440,20 @@ def critic_loss(ens, batch, gamma):
 
 def actor_alpha_loss(ens, obs, target_entropy, damp=0.0):
     """WCSAC's actor: max Q + entropy - (lambda - damp) CVaR(s, pi(s)), damp [N] the damping term of its code (a weaker
-    penalty while the buffer's CVaR is under budget, a stronger one over); SAC's temperature."""
+    penalty while the buffer's CVaR is under budget, a stronger one over); SAC's temperature. --cost-control clip and
+    ensemble clip the penalty at 0; ensemble takes the largest of all members' CVaR at each member's action."""
     action, log_prob, _ = ens.act(obs)
     ens.critic.requires_grad_(False)  # the actor loss trains the actor only
     ens.safety.requires_grad_(False)
     q = ens.q(obs, action).min(dim=1).values  # [N, B]
-    cvar = ens.cvar(obs, action)  # [N, B]
+    cvar = ens.cvar(obs, action) if ens.cost_control != "ensemble" else torch.stack(  # [N, B]; rolled: CVaR_k(s, a_j)
+        [ens.cvar(obs, action.roll(j, 0)).roll(-j, 0) for j in range(ens.num_members)]).max(dim=0).values
     ens.critic.requires_grad_(True)
     ens.safety.requires_grad_(True)
     alpha = ens.log_alpha.exp().detach().unsqueeze(-1)
-    actor_loss = (alpha * log_prob - q + (ens.multiplier().detach() - damp).unsqueeze(-1) * cvar).mean(dim=-1)
+    penalty = ens.multiplier().detach() - damp
+    penalty = penalty if ens.cost_control == "wcsac" else penalty.clamp(min=0)
+    actor_loss = (alpha * log_prob - q + penalty.unsqueeze(-1) * cvar).mean(dim=-1)
     alpha_loss = -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1)
     return actor_loss, alpha_loss
 
@@ -458,25 +470,38 @@ def multiplier_step(ens, optimizer, cvar, budget):
     optimizer.step()
 
 
+def pid_step(pid, episode_cost, cost_limit, gains):
+    """--cost-control pid, after each episode (Stooke, Achiam, Abbeel, ICML 2020, Alg. 2) on its real cost J_c: the
+    integral I <- max(0, I + J_c - limit), lambda <- max(0, K_p (J_c - limit) + K_i I + K_d max(0, J_c - J_c')), J_c'
+    the last episode's. pid [3, N]: (I, J_c', lambda) of every member, in place; all see the composite agent's J_c."""
+    kp, ki, kd = gains
+    pid[0] = (pid[0] + episode_cost - cost_limit).clamp(min=0)
+    pid[2] = (kp * (episode_cost - cost_limit) + ki * pid[0] + kd * (episode_cost - pid[1]).clamp(min=0)).clamp(min=0)
+    pid[1] = episode_cost
+
+
 STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
 
 
 def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, damping=0.0):
     """One gradient step of every member. Returns detached per-member STATS [6, N] (no host sync)."""
     qf_loss, qf_value, qc_loss, cvar = critic_loss(ens, batch, gamma)
+    if ens.cost_control == "ensemble":  # the members' largest CVaR of each of the buffer's (s, a)
+        cvar = cvar.max(dim=0, keepdim=True).values.expand_as(cvar)
     optimizers["critic"].zero_grad()
     optimizers["safety"].zero_grad()
     (qf_loss.sum() + qc_loss.sum()).backward()
     optimizers["critic"].step()
     optimizers["safety"].step()
-    damp = damping * (budget - cvar).mean(dim=-1)  # [N]: WCSAC's damp_s * mean(d - CVaR) on the buffer's (s, a)
+    damp = damping * (budget - cvar).mean(dim=-1) if ens.cost_control != "pid" else 0.0  # [N]: WCSAC's damp_s term
     actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy, damp)
     optimizers["actor"].zero_grad()
     optimizers["alpha"].zero_grad()
     (actor_loss.sum() + alpha_loss.sum()).backward()
     optimizers["actor"].step()
     optimizers["alpha"].step()
-    multiplier_step(ens, optimizers["lambda"], cvar, budget)  # on the CVaR before the critic step: WCSAC's one graph
+    if ens.cost_control != "pid":  # on the CVaR before the critic step: WCSAC's one graph
+        multiplier_step(ens, optimizers["lambda"], cvar, budget)
     ens.update_targets(tau)  # target update period 1 (Table 9)
     return torch.stack([qf_loss, qf_value, actor_loss, alpha_loss, qc_loss, cvar.mean(dim=-1)]).detach()
 
@@ -522,7 +547,7 @@ def main(argv=None):
     N, rr = args.num_members, exact_ratio(args.replay_ratio)
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
-                   args.alpha_init, args.lambda_init, args.risk_level).to(device)
+                   args.alpha_init, args.lambda_init, args.risk_level, args.cost_control).to(device)
     optimizers = make_optimizers(ens, args.lr, args.lambda_lr)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
@@ -568,6 +593,8 @@ def main(argv=None):
                                                args.target_entropy, args.cost_budget, args.damping)
                 loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
             if terminated or truncated:
+                if args.cost_control == "pid":
+                    pid_step(ens.pid, loop.ep_cost, args.cost_limit, args.pid_gains)
                 per_member = {"alpha": ens.log_alpha.detach().exp(), "lambda": ens.multiplier().detach()}
                 log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost, **{
                     f"{name}_{k}": v for name, values in per_member.items() for k, v in enumerate(values.tolist())}})
@@ -637,6 +664,7 @@ def parse_args(argv=None):
 
 # The paper's tasks are Safety Gym's (Sec. 5), made by safety_gymnasium.make on the safety stack (gym.make's checker
 # rejects their 6-value step); built in for the main stack, speed-limit tasks. Every step reports info["cost"].
+COST_CONTROLS = ["wcsac", "clip", "ensemble", "pid"]  # --cost-control
 PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
 # Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
 SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"

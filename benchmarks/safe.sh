@@ -28,7 +28,12 @@ FLAGS=(--total-timesteps 60000 --hidden-size 64 --batch-size 128 --eval-interval
 #        long   WCSAC and RDE+WCSAC, one seed, 200k steps, the defaults, T_reset 100000 (RDE resets every 50k),
 #               under $ROOT/long: does the episode cost approach the limit with time?
 # (The part fix, --cost-head softplus, went with that flag on 2026-12-19: it raised the cost, docs/reproduce.md.)
-PARTS=${PARTS:-mini long}
+#        control  --cost-control (issue 32, fixed here before its runs, 2026-12-19): RDE+WCSAC with each of wcsac (the
+#               default, rerun: today's code no longer repeats the mini part's runs to the digit), clip, ensemble
+#               and pid, 3 seeds, under $ROOT/control; then WCSAC with the best candidate: the most seeds whose
+#               training cost per episode over the second half is at or under 25, then the highest mean final test
+#               return. $OUT/control: report.py --label-by cost_control.
+PARTS=${PARTS:-mini long control}
 start=$(date +%s)
 status=0
 sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
@@ -41,6 +46,28 @@ sweep() {  # sweep ROOT RESET SEEDS METHODS FLAGS...
 [[ " $PARTS " == *" mini "* ]] && sweep "$ROOT/authors" "$RESET" "$SEEDS" "X SR+X RDE+X" "${FLAGS[@]}"
 [[ " $PARTS " == *" long "* ]] && sweep "$ROOT/long" 100000 1 "X RDE+X" "${FLAGS[@]}" --total-timesteps 200000 \
   --eval-interval 10000
+if [[ " $PARTS " == *" control "* ]]; then
+  pids=()  # two chains of one run at a time: 3 seeds per candidate would leave a core idle in each sweep of 2
+  for chain in "wcsac clip" "ensemble pid"; do
+    (WORKERS=1; for c in $chain; do sweep "$ROOT/control/$c" "$RESET" "$SEEDS" RDE+X "${FLAGS[@]}" --cost-control "$c"
+     done; exit $status) & pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  best=$("$PYTHON" - "$ROOT/control" <<'PY'
+import csv, glob, os, statistics, sys
+score = {}
+for c in ["clip", "ensemble", "pid"]:
+    runs = glob.glob(os.path.join(sys.argv[1], c, "**", "RDE+WCSAC_rr1", "seed*"), recursive=True)
+    cost = [statistics.mean(float(r["episodic_cost"]) for r in csv.DictReader(open(os.path.join(run, "progress.csv")))
+                            if int(r["global_step"]) > 30000) for run in runs]
+    ret = [float(list(csv.DictReader(open(os.path.join(run, "evals.csv"))))[-1]["return_mean"]) for run in runs]
+    score[c] = (sum(x <= 25 for x in cost), statistics.mean(ret)) if runs else (-1, 0)
+print(max(score, key=score.get))
+PY
+)
+  echo "safe.sh: the best candidate for WCSAC: $best" >&2
+  sweep "$ROOT/control/$best" "$RESET" "$SEEDS" X "${FLAGS[@]}" --cost-control "$best"
+fi
 echo "safe.sh: runs took $(( $(date +%s) - start )) s" >&2
 # The columns of every run's progress.csv that back docs/safe's claims (episode cost, lambda, the critic's CVaR on
 # the minibatches), small enough to commit: $OUT/progress/<part>_<method>_seed<k>.csv.
@@ -64,5 +91,7 @@ for path in sorted(glob.glob(os.path.join(root, "*", "**", "progress.csv"), recu
         w.writerows(rows)
 PY
 [ -d "$ROOT/authors" ] && { "$PYTHON" report.py "$ROOT/authors" --out "$OUT" --window 5000 || status=1; }
+[ -d "$ROOT/control" ] && { "$PYTHON" report.py "$ROOT/control" --out "$OUT/control" --window 5000 --label-by cost_control ||
+  status=1; }
 [ -d "$ROOT/long" ] && { "$PYTHON" report.py "$ROOT/long" --out "$OUT/long" --window 10000 || status=1; }
 exit $status

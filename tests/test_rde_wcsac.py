@@ -649,6 +649,8 @@ def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_ep
     (["--seed", "1e12"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '1e12'"),
     (["--batch-size", "x"], "argument --batch-size: need a whole number >= 1, got 'x'"),
     (["--batch-size", "2.5"], "argument --batch-size: need a whole number >= 1, got '2.5'"),
+    (["--cost-control", "lagrange"], "argument --cost-control: invalid choice: 'lagrange'"),
+    (["--pid-gains", "0.1", "-1", "0"], "argument --pid-gains: need a finite number >= 0, got '-1'"),
 ])
 def test_bad_input_exits_with_one_line(flags, message, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -723,6 +725,92 @@ def test_a_reset_restores_the_members_softplus_multiplier_and_its_adam_state():
     assert math.isclose(ens.multiplier()[1].item(), 0.7, rel_tol=1e-6) and ens.lagrange[0].item() == other
     state = opt["lambda"].state[ens.lagrange]
     assert state["step"][1] == 0 and state["exp_avg"][1] == 0 and state["exp_avg_sq"][1] == 0 and state["step"][0] == 5
+
+
+# ----------------------------------------------------------------------------- --cost-control's candidates
+def actor_loss_by_hand(ens, obs, penalty, cvar_of=None):
+    """SAC's actor loss plus penalty [N] times the CVaR at the members' own actions (or cvar_of(action) [N, B])."""
+    torch.manual_seed(4)
+    action, log_prob, _ = ens.act(obs)
+    with torch.no_grad():
+        q = ens.q(obs, action).min(dim=1).values
+        cvar = ens.cvar(obs, action) if cvar_of is None else cvar_of(action)
+        return (ens.log_alpha.exp().unsqueeze(-1) * log_prob - q + penalty.unsqueeze(-1) * cvar).mean(dim=-1)
+
+
+@pytest.mark.parametrize("control, penalty", [("wcsac", [-1.3, 0.4]), ("clip", [0.0, 0.4])])
+def test_clip_pays_lambda_minus_damp_for_cvar_but_never_less_than_nothing(control, penalty):
+    """lambda 0.7: damp 2.0 makes WCSAC's penalty -1.3 (cost rewarded), clip's 0; damp 0.3 gives both 0.4."""
+    ens = tiny(2)
+    ens.cost_control = control
+    obs = batch()[0]
+    torch.manual_seed(4)
+    loss, _ = R.actor_alpha_loss(ens, obs, -float(ACT), torch.tensor([2.0, 0.3]))
+    assert torch.allclose(loss.detach(), actor_loss_by_hand(ens, obs, torch.tensor(penalty)), rtol=1e-5, atol=1e-6)
+
+
+def test_ensemble_pays_for_the_members_largest_cvar_at_each_members_action(monkeypatch):
+    """Member i's penalty is max_j CVaR_j(s, a_i), member j's safety critic at member i's proposal, clipped as clip;
+    the multiplier and the damping see max_j CVaR_j(s, a) of the buffer's (s, a)."""
+    ens = tiny(3)
+    ens.cost_control = "ensemble"
+    obs = batch()[0]
+
+    def largest(action):  # [N, B]: row i, max over j of CVaR_j(s, a_i), one member and one proposal at a time
+        return torch.stack([torch.stack([ens.cvar(obs, action[i], member=j) for j in range(3)]).max(dim=0).values
+                            for i in range(3)])
+    torch.manual_seed(4)
+    loss, _ = R.actor_alpha_loss(ens, obs, -float(ACT), torch.tensor([2.0, 0.3, 0.0]))
+    expected = actor_loss_by_hand(ens, obs, torch.tensor([0.0, 0.4, 0.7]), largest)
+    assert torch.allclose(loss.detach(), expected, rtol=1e-5, atol=1e-6)
+    seen, own = {}, R.critic_loss(ens, batch(), 0.99)[3]  # [N, B]: each member's own CVaR of the buffer's (s, a)
+    monkeypatch.setattr(R, "multiplier_step", lambda ens, opt, cvar, budget: seen.setdefault("cvar", cvar))
+    R.wcsac_update(ens, R.make_optimizers(ens, 1e-3, 5e-2), batch(), 0.99, 0.005, -float(ACT), 2.5, 10.0)
+    assert torch.allclose(seen["cvar"], own.max(dim=0).values.expand(3, -1))
+
+
+def test_pid_step_by_hand():
+    """Gains (0.1, 0.01, 0.5), limit 25: costs 60, 10, 30 give I 35, 20, 25 and lambda 33.85, 0 (clipped), 10.75."""
+    pid = torch.zeros(3, 2)
+    for cost, integral, lam in [(60.0, 35.0, 33.85), (10.0, 20.0, 0.0), (30.0, 25.0, 10.75)]:
+        R.pid_step(pid, cost, 25.0, (0.1, 0.01, 0.5))
+        assert torch.allclose(pid, torch.tensor([[integral] * 2, [cost] * 2, [lam] * 2]))
+
+
+def test_pid_lambda_is_the_multiplier_nothing_trains_it_and_there_is_no_damping(monkeypatch):
+    ens = tiny(2)
+    ens.cost_control = "pid"
+    ens.pid[2] = torch.tensor([1.5, 0.0])
+    assert torch.equal(ens.multiplier(), torch.tensor([1.5, 0.0]))
+    seen, actor_alpha_loss = {}, R.actor_alpha_loss
+
+    def actor_spy(ens, obs, target_entropy, damp):
+        seen["damp"] = damp
+        return actor_alpha_loss(ens, obs, target_entropy, damp)
+    monkeypatch.setattr(R, "actor_alpha_loss", actor_spy)
+    raw = ens.lagrange.detach().clone()
+    R.wcsac_update(ens, R.make_optimizers(ens, 1e-3, 5e-2), batch(), 0.99, 0.005, -float(ACT), 2.5, 10.0)
+    assert seen["damp"] == 0.0 and torch.equal(ens.lagrange.detach(), raw)
+
+
+def test_a_reset_leaves_the_members_pid_fresh_and_the_other_member_as_it_was():
+    ens = tiny(2)
+    ens.pid.copy_(torch.tensor([[35.0, 20.0], [60.0, 60.0], [3.9, 2.1]]))
+    R.reset_member(ens, R.make_optimizers(ens, 1e-3, 5e-2), 1)
+    assert torch.equal(ens.pid, torch.tensor([[35.0, 0.0], [60.0, 60.0], [3.9, 0.0]]))  # the last cost: the composite's
+
+
+def test_a_pid_run_steps_lambda_on_each_episodes_real_cost(tmp_run):
+    """Costly: 10 per 10-step episode. Limit 4, gains (0.1, 0.01, 0): I 6, 12, ..., lambda 0.6 + 0.01 I."""
+    R.main(["--env", "RDETestCostly-v0", "--hidden-size", "8", "--batch-size", "8", "--learning-starts", "20",
+            "--total-timesteps", "50", "--eval-interval", "50", "--eval-episodes", "1", "--cost-limit", "4",
+            "--cost-control", "pid", "--pid-gains", "0.1", "0.01", "0", "--reset-interval", "0", "--no-progress-bar",
+            "--log-dir", tmp_run])
+    rows = read_csv(os.path.join(tmp_run, "progress.csv"))
+    assert [float(r["episodic_cost"]) for r in rows] == [10.0] * 5 and int(rows[-1]["grad_step"]) == 30
+    for i, r in enumerate(rows, 1):
+        for k in range(2):
+            assert math.isclose(float(r[f"lambda_{k}"]), 0.6 + 0.01 * 6 * i, rel_tol=1e-6)
 
 
 # ----------------------------------------------------------------------------- the safety critics' error, measured
