@@ -70,4 +70,26 @@ if [[ " $PARTS " == *" measure2 "* ]]; then
     --root "$ROOT/2/measure" --run --workers "$WORKERS" -- "${P2[@]}" || status=1
   "$PYTHON" benchmarks/relearn.py "$ROOT"/2/measure/dmc/Pendulum-v1/SAC_rr1/seed* || status=1
 fi
+# Measured (2026-12-19): 6000, 6000, 5000 and 11000 gradient steps to 90% of the plateau (seeds 101-104). The longest,
+# 11000, sets T_reset = 33000 gradient steps. SR+SAC resets at 33k and 66k; RDE+SAC's two members in turn every 16.5k,
+# each twice by 66k. The runs are 80k env steps long: 11k steps (the longest relearning) after the last reset, and
+# 1000 random steps first. Step 2 (pilot2): the priming strength, on seeds 201-203 (used nowhere else), SAC primed
+# by 10000 or 50000 updates on the first 1000 transitions, 20k steps as step 1 (whose runs are its unprimed
+# reference). Rule, fixed before the pilot: the strength with the most seeds whose area under the curve (the mean
+# evaluation return over the run) is below the lowest of step 1's; a tie goes to the smaller strength.
+RESET2=33000
+if [[ " $PARTS " == *" pilot2 "* ]]; then
+  for prime in 10000 50000; do
+    "$PYTHON" sweep.py --suite dmc --envs Pendulum-v1 --methods X --replay-ratios 1 --seeds 201 202 203 \
+      --root "$ROOT/2/pilot-prime$prime" --run --workers "$WORKERS" -- "${P2[@]}" --prime-updates $prime || status=1
+  done
+  for run in "$ROOT"/2/measure "$ROOT"/2/pilot-prime*; do  # the area: report.py --score auc's mean return
+    "$PYTHON" - "$run"/dmc/Pendulum-v1/SAC_rr1/seed* <<'PY' || status=1
+import csv, os, sys
+for run in sys.argv[1:]:
+    rows = list(csv.DictReader(open(os.path.join(run, "evals.csv"))))
+    print(f"{run}: area {sum(float(r['return_mean']) for r in rows) / len(rows):.1f}, last {rows[-1]['return_mean']}")
+PY
+  done
+fi
 exit $status
