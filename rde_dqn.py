@@ -1,10 +1,9 @@
 """RDE+DQN: Reset with Deep Ensemble agents on top of DQN, for MiniGrid and Atari-100k.
 
-Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep
-Ensemble Agents", NeurIPS 2023. N DQN agents share one replay buffer, are reset one at a time
-(Sec. 3.1) and are composed into the single agent that acts: with probability epsilon a random
-action, otherwise each member's greedy action is scored by the Q-network of the member reset
-longest ago and one is sampled by Eq. 2 (Sec. 3.2). Algorithm 1 is the training loop in `main`.
+Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents", NeurIPS
+2023. N DQN agents share one replay buffer, are reset one at a time (Sec. 3.1) and are composed into the single agent
+that acts: with probability epsilon a random action, otherwise each member's greedy action is scored by the Q-network
+of the member reset longest ago and one is sampled by Eq. 2 (Sec. 3.2). Algorithm 1 is the training loop in `main`.
 
     python rde_dqn.py --env MiniGrid-FourRooms-v0 --replay-ratio 0.5          # RDE+DQN (N=2)
     python rde_dqn.py --env Pong --replay-ratio 4 --num-members 1            # SR+DQN
@@ -57,15 +56,14 @@ PER_TASK = {
 RESET_INTERVAL_40K = {"Assault", "Asterix", "BattleZone", "Boxing", "CrazyClimber", "Freeway", "Frostbite", "Krull",
                       "MsPacman", "Qbert", "Seaquest", "UpNDown"}
 RESET_LAST_2 = {"Amidar", "Asterix", "BankHeist", "Freeway", "Frostbite", "Gopher", "Hero", "Kangaroo", "Pong"}
+NUM_LAYERS = 5  # both Q-networks: Nature CNN (3 conv + 2 linear) for Atari, 5-layer MLP otherwise (Sec. 4.1)
+STATS = ["q_loss", "q_value"]  # dqn_update's, per member, in progress.csv
 
 
 def arguments():
     """Every flag with its default (a None one: its task family's, PER_TASK) and, in its type, the values it takes."""
-    p = Parser(prog="rde_dqn.py", description=__doc__.split("\n\n")[0],
-               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-
-    def per_task(name):  # a None default's values by task family, for the help
-        return "; None: " + ", ".join(f"{family} {value}" for family, value in zip(FAMILIES, PER_TASK[name]))
+    p = Parser(prog="rde_dqn.py", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+               description=__doc__.split("\n\n")[0] + " A None default is the task family's (docs/rde_dqn.md).")
     on_off, positive = argparse.BooleanOptionalAction, number(float, 0, above=True)
     count, size, fraction = number(int, 0), number(int, 1), number(float, 0, 1)  # >= 0, >= 1, in [0, 1]
     g = p.add_argument_group("experiment").add_argument
@@ -75,36 +73,32 @@ def arguments():
     g("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of python, numpy, torch and the environment")
     g("--cuda", action=on_off, default=True, help="use CUDA if available")
     g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
-    g("--total-timesteps", type=size, default=None, help="environment steps" + per_task("total_timesteps"))
+    g("--total-timesteps", type=size, default=None, help="environment steps")
     g = p.add_argument_group("DQN (defaults: Table 7 for Atari-100k, Table 8 for MiniGrid)").add_argument
-    g("--learning-starts", type=count, default=None, help="initial random steps" + per_task("learning_starts"))
-    g("--batch-size", type=size, default=None, help="minibatch size" + per_task("batch_size"))
-    g("--buffer-size", type=size, default=None, help="replay buffer capacity" + per_task("buffer_size"))
+    g("--learning-starts", type=count, default=None, help="initial random steps")
+    g("--batch-size", type=size, default=None, help="minibatch size")
+    g("--buffer-size", type=size, default=None, help="replay buffer capacity")
     g("--gamma", type=fraction, default=0.99, help="discount factor")
-    g("--tau", type=number(float, 0, 1, above=True), default=None, help="Polyak weight, 1: hard copy" + per_task("tau"))
-    g("--target-update-interval", type=size, default=None, help="env steps between target updates"
-      + per_task("target_update_interval"))
-    g("--lr", type=positive, default=None, help="learning rate" + per_task("lr"))
-    g("--optimizer", choices=["adam", "rmsprop"], default=None, help="optimizer" + per_task("optimizer"))
+    g("--tau", type=number(float, 0, 1, above=True), default=None, help="Polyak weight, 1: hard copy")
+    g("--target-update-interval", type=size, default=None, help="env steps between target updates")
+    g("--lr", type=positive, default=None, help="learning rate")
+    g("--optimizer", choices=["adam", "rmsprop"], default=None, help="optimizer")
     g("--max-grad-norm", type=positive, default=10.0, help="clip each member's gradient norm (Table 7)")
-    g("--reward-scale", type=positive, default=None, help="factor on the learner's reward (not the logged returns)"
-      + per_task("reward_scale"))
-    g("--hidden-size", type=size, default=None, help="hidden units (CNN: 1 layer, MLP: 4)" + per_task("hidden_size"))
-    g("--start-e", type=fraction, default=None, help="initial epsilon" + per_task("start_e"))
-    g("--end-e", type=fraction, default=None, help="final epsilon" + per_task("end_e"))
-    g("--exploration-steps", type=size, default=None, help="env steps of linear epsilon decay, from step 0"
-      + per_task("exploration_steps"))
+    g("--reward-scale", type=positive, default=None, help="factor on the learner's reward (not the logged returns)")
+    g("--hidden-size", type=size, default=None, help="hidden units (CNN: 1 layer, MLP: 4)")
+    g("--start-e", type=fraction, default=None, help="initial epsilon")
+    g("--end-e", type=fraction, default=None, help="final epsilon")
+    g("--exploration-steps", type=size, default=None, help="env steps of linear epsilon decay, from step 0")
     g = p.add_argument_group("RDE (defaults: Tables 6-8)").add_argument
     g("--num-members", type=size, default=2, help="ensemble size N (1 = DQN or SR+DQN)")
     g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")
     g("--reset-interval", type=count, default=None, help="T_reset in gradient steps of one member; resets are "
-      "T_reset/(N*RR) env steps apart; 0 = never" + per_task("reset_interval") + "; 4e4 for Table 6's 12 games "
-      "(MsPacman, ...), 1e5 for FourRooms and SimpleCrossing")
+      "T_reset/(N*RR) env steps apart; 0 = never")
     g("--reset-depth", type=lambda d: int(d) if d.isdigit() else d, choices=[*range(1, NUM_LAYERS + 1), "all"],
-      default=None, help="final layers to re-draw" + per_task("reset_depth") + "; 2 for Table 7's 9 games (Pong, ...)")
+      default=None, help="final layers to re-draw")
     g("--beta", type=number(), default=50.0, help="action-select coefficient of Eq. 2")
     g = p.add_argument_group("evaluation, logging and checkpoints (ours: the paper does not give them)").add_argument
-    g("--eval-interval", type=size, default=None, help="env steps between evaluations" + per_task("eval_interval"))
+    g("--eval-interval", type=size, default=None, help="env steps between evaluations")
     g("--eval-episodes", type=size, default=10, help="episodes (whole games on Atari) per evaluation")
     g("--eval-epsilon", type=fraction, default=0.001, help="epsilon of the evaluated composite agent")
     g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
@@ -115,7 +109,7 @@ def arguments():
       "free, looked at again at every progress row (OMP_NUM_THREADS, where set, fixes the count)")
     g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
     g("--checkpoint-interval", type=count, default=None, help="env steps between checkpoints, each at the next "
-      "episode end (a whole game on Atari); 0 = none" + per_task("checkpoint_interval"))
+      "episode end (a whole game on Atari); 0 = none")
     g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="keep the replay buffer in checkpoints ('no' "
       "changes a resumed run: it refills an empty buffer)")
     g("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR from its checkpoint, with its "
@@ -134,11 +128,6 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(num_members, 1, out_features))
 
-    def init_member(self, k):
-        bound = 1 / math.sqrt(self.weight.shape[-2])  # nn.Linear's default initialisation
-        self.weight[k].uniform_(-bound, bound)  # in place: the optimizer keeps holding this tensor
-        self.bias[k].uniform_(-bound, bound)
-
     def forward(self, x):
         if x.dim() == 2:  # an input shared by all members: [B, in] seen as [N, B, in], without a copy
             x = x.expand(self.weight.shape[0], *x.shape)
@@ -154,18 +143,10 @@ class EnsembleConv2d(nn.Module):
         self.bias = nn.Parameter(torch.empty(num_members, out_channels))
         self.stride = stride
 
-    def init_member(self, k):
-        bound = 1 / math.sqrt(self.weight[0, 0].numel())  # nn.Conv2d's default initialisation (fan-in)
-        self.weight[k].uniform_(-bound, bound)
-        self.bias[k].uniform_(-bound, bound)
-
     def forward(self, x):
         N, _, in_channels = self.weight.shape[:3]
         groups = N if x.shape[1] == N * in_channels else 1  # a shared input feeds all N filter banks at once
         return F.conv2d(x, self.weight.flatten(0, 1), self.bias.flatten(), self.stride, groups=groups)
-
-
-NUM_LAYERS = 5  # both Q-networks: Nature CNN (3 conv + 2 linear) for Atari, 5-layer MLP otherwise (Sec. 4.1)
 
 
 class QNetwork(nn.Module):
@@ -174,8 +155,7 @@ class QNetwork(nn.Module):
     def __init__(self, N, obs_shape, num_actions, hidden, cnn):
         super().__init__()
         self.cnn = cnn
-        convs = [EnsembleConv2d(N, i, o, k, s) for i, o, k, s in [(obs_shape[0], 32, 8, 4), (32, 64, 4, 2),
-                                                                  (64, 64, 3, 1)]] if cnn else []
+        convs = [EnsembleConv2d(N, *conv) for conv in [(obs_shape[0], 32, 8, 4), (32, 64, 4, 2), (64, 64, 3, 1)] if cnn]
         sizes = [64 * 7 * 7, hidden, num_actions] if cnn else [obs_shape[0], *[hidden] * 4, num_actions]
         self.layers = nn.ModuleList(convs + [EnsembleLinear(N, i, o) for i, o in zip(sizes[:-1], sizes[1:])])
 
@@ -206,8 +186,9 @@ class Ensemble(nn.Module):
     def init_member(self, k, depth):
         """Draw the last `depth` layers of member k afresh (output layer first) and copy them to its target."""
         for layer, target in zip(self.q.layers[::-1][:depth], self.q_target.layers[::-1][:depth]):
-            layer.init_member(k)
-            for t, s in zip(target.parameters(), layer.parameters()):
+            bound = 1 / math.sqrt(layer.weight[k].numel() // layer.bias[k].numel())  # nn.Linear's and nn.Conv2d's init
+            for t, s in zip(target.parameters(), layer.parameters()):  # weight, then bias
+                s[k].uniform_(-bound, bound)  # in place: the optimizer keeps holding this tensor
                 t[k] = s[k]
 
     @torch.no_grad()
@@ -262,10 +243,9 @@ class EnsembleAdam:
 
 # ---------------------------------------------------------------------------------------------
 # Replay buffer: single frames stored once, on the training device. Slot i holds the newest frame of s_t, a_t, the
-# clipped reward and the learning terminal; s_{t+1} is slot i + 1, and an episode's last observation takes a slot of
-# its own that starts no transition. Stacks are rebuilt at sampling, repeating an episode's first frame before its
-# start (FrameStackObservation's padding). Vectors (stack 1) keep s_{t+1} in slot i too (next_frames): every slot is
-# a transition, and a minibatch a plain uniform draw.
+# clipped reward and the learning terminal; s_{t+1} is slot i + 1; an episode's last observation takes a slot that
+# starts no transition. Stacks are rebuilt at sampling, repeating an episode's first frame before its start
+# (FrameStackObservation's padding). Vectors (stack 1) keep s_{t+1} in slot i (next_frames): any slot can be drawn.
 class ReplayBuffer:
     TENSORS = ["frames", "next_frames", "action", "reward", "terminal", "first", "valid"]  # what a checkpoint keeps
 
@@ -320,8 +300,7 @@ class ReplayBuffer:
 
 
 # ---------------------------------------------------------------------------------------------
-# RDE: the schedule of Alg. 1, the selection of Eq. 2 and the reset of one member (Sec. 3).
-# Pure functions of their arguments; rde_sac.py and rde_wcsac.py carry the same copies.
+# RDE (Sec. 3), pure functions: Eq. 2's selection and Alg. 1's schedule (the same in every script), one member's reset.
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|). Departs from the printed
     temperature beta / max Q, which scales with Q, flips sign when max Q < 0 and divides by zero at beta = 0
@@ -368,12 +347,10 @@ def composite_action(ens, obs, beta, num_resets, generator=None):
     proposals = q.argmax(dim=-1)  # [N]
     if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
         return proposals, torch.zeros(1, dtype=torch.long, device=q.device)
-    if num_resets == 0:
-        p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=q.device)
-    else:
-        p_select = selection_probs(q[oldest_member(num_resets, ens.num_members), proposals], beta)
-        # A diverged Q's NaN must not reach multinomial (on CUDA: a device assert); RunLog.episode stops the run.
-        p_select = torch.where(p_select.isfinite().all(), p_select, 1 / len(p_select))
+    p_select = selection_probs(q[oldest_member(num_resets, ens.num_members), proposals], beta)
+    # Uniform before the first reset (no member is older than another), and where a diverged Q's NaN would reach
+    # multinomial (on CUDA: a device assert; RunLog.episode stops the run).
+    p_select = torch.where(p_select.isfinite().all() & (num_resets > 0), p_select, 1 / len(p_select))
     chosen = torch.multinomial(p_select, 1, generator=generator)
     return proposals[chosen], chosen
 
@@ -382,8 +359,7 @@ def select_action(ens, obs, epsilon, beta, num_resets, num_actions, device, rng=
     """Epsilon-greedy around the composite agent: (action, chosen member); a random action involves no member (None)."""
     if rng.random() < epsilon:
         return int(rng.randint(num_actions)), None
-    action, chosen = composite_action(ens, torch.as_tensor(np.asarray(obs)[None], device=device), beta, num_resets,
-                                      generator)
+    action, chosen = composite_action(ens, torch.as_tensor(obs, device=device)[None], beta, num_resets, generator)
     return action.tolist()[0], chosen  # the action's copy to the host: the step's one sync
 
 
@@ -397,8 +373,7 @@ def linear_schedule(start_e, end_e, duration, t):
 # DQN's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N'): one optimizer
 # (EnsembleAdam above, or Table 8's RMSprop), losses [N] (one per member), shapes [N, B] throughout.
 class EnsembleRMSprop(EnsembleAdam):
-    """torch.optim.RMSprop (alpha 0.99, eps 1e-8, no momentum, not centred; Table 8's MiniGrid optimizer), a few ops
-    per parameter; its one state, g^2's running mean, is kept, reset and loaded by EnsembleAdam's methods."""
+    """Table 8's torch.optim.RMSprop (its defaults: alpha 0.99, eps 1e-8); EnsembleAdam's methods reset and load it."""
 
     def __init__(self, params, lr, alpha=0.99, eps=1e-8):
         self.params, self.lr, self.alpha, self.eps = list(params), lr, alpha, eps
@@ -413,18 +388,13 @@ class EnsembleRMSprop(EnsembleAdam):
             p.addcdiv_(p.grad, square_avg.sqrt().add_(self.eps), value=-self.lr)
 
 
-def make_optimizer(ens, name, lr):  # one over the whole Q-network, its state per parameter and member
-    return {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[name](ens.q.parameters(), lr)
-
-
 def dqn_loss(ens, batch, gamma):
     obs, action, reward, next_obs, terminal = batch
     with torch.no_grad():
         next_q = ens.q_target(next_obs).max(dim=-1).values  # [N, B]
         # Bootstrap through time-limit truncation: only a terminal (or, on Atari, a lost life) stops the return.
         target = reward + gamma * (1 - terminal) * next_q
-    q_all = ens.q(obs)  # [N, B, A]
-    q = q_all.gather(-1, action.view(1, -1, 1).expand(q_all.shape[0], -1, 1)).squeeze(-1)
+    q = ens.q(obs).gather(-1, action.view(1, -1, 1).expand(ens.num_members, -1, 1)).squeeze(-1)  # [N, B]
     # Huber loss, as SB3's DQN (the paper's codebase); the paper does not name its loss.
     return F.smooth_l1_loss(q, target, reduction="none").mean(dim=-1), q.detach().mean(dim=-1)
 
@@ -436,9 +406,6 @@ def clip_grad_norm_per_member(params, max_norm):
     scale = (max_norm / (norm + 1e-6)).clamp_(max=1.0)
     for p in params:
         p.grad.mul_(scale.view(-1, *[1] * (p.dim() - 1)))
-
-
-STATS = ["q_loss", "q_value"]  # dqn_update's, per member, in progress.csv
 
 
 def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
@@ -453,20 +420,16 @@ def dqn_update(ens, optimizer, batch, gamma, max_grad_norm):
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, epsilon, beta, num_resets, device, seed, global_step):
-    """The composite agent with a small epsilon (on Atari whole games), drawing from generators seeded by (seed, step),
-    so that how often one evaluates never changes the training run."""
-    rng = np.random.RandomState(episode_seed(seed, 1, global_step))
+    """The composite agent at a small epsilon (Atari: whole games) on RNGs of its own: it never changes the training."""
+    rng, returns = np.random.RandomState(episode_seed(seed, 1, global_step)), [0.0] * episodes
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
-    returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
-        done, ret = False, 0.0
+        done = False
         while not done:
-            action, _ = select_action(ens, obs, epsilon, beta, num_resets, int(env.action_space.n), device, rng,
-                                      generator)
+            action, _ = select_action(ens, obs, epsilon, beta, num_resets, env.action_space.n, device, rng, generator)
             obs, reward, terminated, truncated, _ = env.step(action)
-            ret, done = ret + float(reward), terminated or truncated
-        returns.append(ret)
+            returns[i], done = returns[i] + float(reward), terminated or truncated
     return {"return_mean": float(np.mean(returns)), "return_std": float(np.std(returns))}
 
 
@@ -485,11 +448,10 @@ def main(argv=None):
     depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, exact_ratio(args.replay_ratio)
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
-    optimizer = make_optimizer(ens, args.optimizer, args.lr)
+    optimizer = {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[args.optimizer](ens.q.parameters(), args.lr)
     # A slot per step, and on Atari one per episode's last observation: 2 * total + 1 hold a whole run.
-    rb = ReplayBuffer(min(args.buffer_size, (2 if atari else 1) * args.total_timesteps + 1),
-                      obs_shape[1:] if atari else obs_shape, torch.uint8 if atari else torch.float32,
-                      obs_shape[0] if atari else 1, device)
+    rb = ReplayBuffer(min(args.buffer_size, (2 if atari else 1) * args.total_timesteps + 1),  # frame, dtype, stack:
+                      *((obs_shape[1:], torch.uint8, obs_shape[0]) if atari else (obs_shape, torch.float32, 1)), device)
     # Everything the loop carries from step to step, in one place: a checkpoint saves it whole.
     loop = SimpleNamespace(global_step=0, grad_step=0, num_resets=0, episode=0, ep_return=0.0, ep_length=0,
                            stats_sum=torch.zeros(len(STATS), N, device=device), stats_count=0,
@@ -507,7 +469,6 @@ def main(argv=None):
     try:
         reset_due(ens, optimizer, loop, args.reset_interval, rr, depth, log)  # a checkpoint comes before its resets
         obs, info = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
-        lives = info.get("lives")
         while loop.global_step < args.total_timesteps:
             loop.global_step += 1
             t = loop.global_step
@@ -518,16 +479,15 @@ def main(argv=None):
             if chosen is not None:
                 loop.chosen_counts[chosen] += 1
             # Alg. 1: execute a_t, store the transition in D (on Atari a clipped reward, a terminal at each life lost).
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            learn_reward, terminal = for_learning(reward, terminated, info.get("lives"), lives, atari,
-                                                  args.reward_scale)
-            rb.add(obs, action, learn_reward, terminal, next_obs, terminated or truncated)
-            obs, lives, loop.ep_return, loop.ep_length = (next_obs, info.get("lives"), loop.ep_return + float(reward),
-                                                          loop.ep_length + 1)
+            next_obs, reward, terminated, truncated, next_info = env.step(action)
+            r_learn, terminal = for_learning(reward, terminated, next_info.get("lives"), info.get("lives"), atari,
+                                             args.reward_scale)
+            rb.add(obs, action, r_learn, terminal, next_obs, terminated or truncated)
+            obs, info, loop.ep_return, loop.ep_length = (next_obs, next_info, loop.ep_return + float(reward),
+                                                         loop.ep_length + 1)
             # Alg. 1: for j = 1..RR, sample a minibatch and update theta_1..theta_N on it.
             while loop.grad_step < num_updates_due(t, args.learning_starts, rr):
-                loop.stats_sum += dqn_update(ens, optimizer, rb.sample(args.batch_size), args.gamma,
-                                             args.max_grad_norm)
+                loop.stats_sum += dqn_update(ens, optimizer, rb.sample(args.batch_size), args.gamma, args.max_grad_norm)
                 loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
             # Target networks: every --target-update-interval env steps (SB3's period; Tables 7-8).
             if t > args.learning_starts and t % args.target_update_interval == 0:
@@ -536,7 +496,6 @@ def main(argv=None):
                 log.episode(loop, {"epsilon": round(epsilon, 6)})
                 loop.episode += 1
                 obs, info = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
-                lives = info.get("lives")
             # Evaluation, checkpoint and final model come before this step's resets: a score taken at a reset
             # step is the trained agent's, not a freshly reset member's (Nikishin et al. evaluate first too).
             if t % args.eval_interval == 0 or t == args.total_timesteps:
@@ -588,9 +547,7 @@ def parse_args(argv=None):
                         reset_depth=2 if game in RESET_LAST_2 else 1)
     elif args.family == "minigrid" and ("FourRooms" in args.env_id or "SimpleCrossing" in args.env_id):
         defaults["reset_interval"] = 100_000  # Table 8: 1e5 for these, 2e5 for the other tasks
-    for name, value in defaults.items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
+    vars(args).update({name: value for name, value in defaults.items() if getattr(args, name) is None})
     args.method = method_name("DQN", args.num_members, args.reset_interval)
     return args
 
@@ -632,8 +589,7 @@ def did_you_mean(name, candidates):
     return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
-# The 26 games of Atari-100k and the five MiniGrid tasks of Table 8 (App. B.3 lists SimpleCrossingS9N1 twice; the
-# fifth is LavaGapS7).
+# Atari-100k's 26 games and Table 8's MiniGrid tasks (App. B.3 lists SimpleCrossingS9N1 twice; the fifth is LavaGapS7).
 ATARI_100K = ["Alien", "Amidar", "Assault", "Asterix", "BankHeist", "BattleZone", "Boxing", "Breakout",
               "ChopperCommand", "CrazyClimber", "DemonAttack", "Freeway", "Frostbite", "Gopher", "Hero", "Jamesbond",
               "Kangaroo", "Krull", "KungFuMaster", "MsPacman", "Pong", "PrivateEye", "Qbert", "RoadRunner", "Seaquest",
@@ -645,78 +601,68 @@ MINIGRID_TASKS = ["MiniGrid-GoToDoor-8x8-v0", "MiniGrid-LavaCrossingS9N1-v0", "M
 def resolve_env(name, error):
     """(gymnasium id, family) of an Atari-100k game ('Ms Pacman') or ALE id (its variants differ only in what make_env
     sets: each is its game's ALE/<Game>-v5), a MiniGrid task ('FourRooms') or id, or a discrete-action gymnasium id."""
-    import ale_py  # noqa: F401  (registers the ALE/... ids)
-    import minigrid  # noqa: F401  (registers the MiniGrid-... ids)
+    __import__("ale_py"), __import__("minigrid")  # importing them registers the ALE/... and MiniGrid-... ids
     key = name.lower().replace(" ", "").replace("_", "")
-    games = {g.lower(): f"ALE/{g}-v5" for g in ATARI_100K}
-    tasks = {**{t.lower(): t for t in MINIGRID_TASKS}, **{t[9:-3].lower(): t for t in MINIGRID_TASKS}}  # FourRooms
-    if key in games:
-        return games[key], "atari"
-    if key in tasks:
-        return tasks[key], "minigrid"
+    named = {g.lower(): (f"ALE/{g}-v5", "atari") for g in ATARI_100K}
+    named.update({n.lower(): (t, "minigrid") for t in MINIGRID_TASKS for n in (t, t[9:-3])})  # t[9:-3]: FourRooms
+    if key in named:
+        return named[key]
     spec = gym.registry.get(name)
     if spec is None:
         known = [*ATARI_100K, *MINIGRID_TASKS, *(t[9:-3] for t in MINIGRID_TASKS), *gym.registry]
-        error(f"unknown environment '{name}'{did_you_mean(name, known)}; an Atari-100k game (e.g. Pong, MsPacman) "
-              f"or any ALE id, a MiniGrid task (e.g. FourRooms, MiniGrid-GoToDoor-8x8-v0) or any MiniGrid id, or a "
-              f"gymnasium id with discrete actions, e.g. CartPole-v1")
+        error(f"unknown environment '{name}'{did_you_mean(name, known)}; an Atari-100k game (e.g. Pong) or any ALE id, "
+              f"a MiniGrid task (e.g. FourRooms) or any MiniGrid id, or a discrete-action gymnasium id (CartPole-v1)")
     if spec.entry_point == "ale_py.env:AtariEnv":
         return next(i for i, s in gym.registry.items() if i.startswith("ALE/") and i.endswith("-v5")
                     and s.entry_point == spec.entry_point and s.kwargs["game"] == spec.kwargs["game"]), "atari"
     if name.startswith("MiniGrid-"):
         return name, "minigrid"
-    try:
+    try:  # error() exits by SystemExit, which `except Exception` lets through
         with gym.make(name) as probe:
-            spaces = probe.action_space, probe.observation_space
+            if not isinstance(probe.action_space, gym.spaces.Discrete):
+                error(f"{name} has no discrete action space; DQN needs one")
+            if not (isinstance(probe.observation_space, gym.spaces.Box) and len(probe.observation_space.shape) == 1):
+                error(f"{name} has no flat Box observation; use an Atari, MiniGrid or vector-observation task")
     except Exception as e:  # e.g. an optional dependency of that environment is missing
         error(f"cannot make {name}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-    if not isinstance(spaces[0], gym.spaces.Discrete):
-        error(f"{name} has no discrete action space; DQN needs one")
-    if not (isinstance(spaces[1], gym.spaces.Box) and len(spaces[1].shape) == 1):
-        error(f"{name} has no flat Box observation; use an Atari, MiniGrid or vector-observation task")
     return name, "classic"
 
 
-# MiniGrid observation as one flat vector. The image cells are (object, colour, state) indices, scaled by their
-# largest values in minigrid.core.constants (OBJECT_TO_IDX 'agent' 10, COLOR_TO_IDX 'grey' 5, STATE 'locked' 2).
-# The mission enters as a bag of words over a fixed vocabulary, so GoToDoor's target colour reaches the network.
+# MiniGrid as one vector: the image cells' (object, colour, state) indices over their largest in minigrid.core.constants
+# ('agent' 10, 'grey' 5, 'locked' 2), the direction one-hot and the mission's words (GoToDoor's target colour).
 IMAGE_SCALE = np.array([10.0, 5.0, 2.0], dtype=np.float32)
 MISSION_WORDS = ["red", "green", "blue", "purple", "yellow", "grey", "door", "key", "ball", "box", "goal", "lava",
                  "wall", "go", "pick", "open", "put", "next", "get", "avoid", "find", "reach", "unlock", "opening"]
 
 
 def minigrid_vector(obs):
-    words = set(obs["mission"].split())
     return np.concatenate([(obs["image"] / IMAGE_SCALE).ravel(), np.eye(4)[obs["direction"]],
-                           [w in words for w in MISSION_WORDS]]).astype(np.float32)
+                           np.isin(MISSION_WORDS, obs["mission"].split())]).astype(np.float32)
 
 
 def make_env(env_id, family):
+    __import__("ale_py"), __import__("minigrid")  # importing them registers the ALE/... and MiniGrid-... ids
     if family == "atari":  # the Atari-100k protocol (Table 7): no sticky actions, 30 no-ops, 108k-frame cap
-        import ale_py  # noqa: F401  (registers the ALE ids)
         env = gym.make(env_id, frameskip=1, repeat_action_probability=0.0, full_action_space=False,
                        max_num_frames_per_episode=108_000)
         env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True,
                                               terminal_on_life_loss=False)  # life loss: for learning only, in main
         return gym.wrappers.FrameStackObservation(env, 4)  # padding: the reset frame, as ReplayBuffer rebuilds it
     if family == "minigrid":
-        import minigrid  # noqa: F401
         space = gym.spaces.Box(0.0, 1.0, (7 * 7 * 3 + 4 + len(MISSION_WORDS),), np.float32)
         return gym.wrappers.TransformObservation(gym.make(env_id, max_steps=100), minigrid_vector, space)  # Table 8
     return gym.make(env_id)  # classic control: flat observations as they are
 
 
 def for_learning(reward, terminated, lives, prev_lives, atari, reward_scale):
-    """The learner's reward and terminal: on Atari the reward clipped to [-1, 1], a terminal at each life lost (Table
-    7; episodes stay whole games); elsewhere the reward times --reward-scale (MiniGrid: App. B.3's R_1 = 10)."""
+    """Reward and terminal as learned: Atari's clipped to [-1, 1], a terminal per lost life (Table 7); else scaled."""
     if not atari:
         return float(reward) * reward_scale, bool(terminated)
     return float(np.clip(reward, -1.0, 1.0)), bool(terminated or (lives is not None and lives < prev_lives))
 
 
 def episode_seed(*keys):
-    """The environment seed of one episode, from (run seed, 0 = training / 1 = evaluation, index...):
-    every episode is seeded, so a resumed run meets the same episodes as an uninterrupted one."""
+    """The seed of one episode from (run seed, 0 train / 1 evaluation, index...): a resumed run meets the same ones."""
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
@@ -740,13 +686,11 @@ def load_checkpoint(path, ens, optimizer, rb, fresh):
     """A checkpoint restored into freshly built objects; returns the loop state. One line if it cannot be used."""
     state = read_checkpoint(path, "rde_dqn", ens.num_members)
     if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
-        usage_error(f"{path} was written by another version of rde_dqn.py (its loop state differs); resume it "
-                    f"with that version")
+        usage_error(f"{path} was written by another version of rde_dqn.py (its loop state differs); use that version")
     try:
         ens.load_state_dict(state["ensemble"])
         optimizer.load_state_dict(state["optimizer"])
-        buffer = state["buffer"]
-        if buffer is not None:
+        if (buffer := state["buffer"]) is not None:  # None: saved without (--checkpoint-buffer no)
             rb.size = len(buffer["frames"])
             for name in rb.TENSORS:
                 getattr(rb, name)[:rb.size] = buffer[name]

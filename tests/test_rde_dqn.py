@@ -43,9 +43,13 @@ def batch(cnn=False, B=16, seed=1):
             (torch.rand(B, generator=g) < 0.2).float())
 
 
+def make_optimizer(ens, name, lr):  # as main builds it: one over the whole Q-network, its state per member
+    return {"adam": R.EnsembleAdam, "rmsprop": R.EnsembleRMSprop}[name](ens.q.parameters(), lr)
+
+
 def trained(N, cnn=False, optimizer="adam", lr=1e-2):
     ens = tiny(N, cnn)
-    opt = R.make_optimizer(ens, optimizer, lr)
+    opt = make_optimizer(ens, optimizer, lr)
     for i in range(4):
         R.dqn_update(ens, opt, batch(cnn, B=8 if cnn else 16, seed=i), 0.99, 10.0)
         ens.update_targets(0.5)  # targets differ from the online networks, so the copy on reset is visible
@@ -242,7 +246,7 @@ def test_dqn_update_clips_each_members_gradient_before_its_step():
     """dqn_update clips between backward and the step: with a cap far below the gradients' norms, every member's
     step is taken with a gradient of exactly that norm (left in the optimizer's gradients after the step)."""
     ens = tiny(2)
-    optimizer = R.make_optimizer(ens, "adam", 1e-3)
+    optimizer = make_optimizer(ens, "adam", 1e-3)
     R.dqn_update(ens, optimizer, batch(), 0.99, 1e-4)
     norms = torch.stack([p.grad.flatten(1).norm(dim=1) for p in optimizer.params]).norm(dim=0)
     assert torch.allclose(norms, torch.full((2,), 1e-4), rtol=1e-3), norms
@@ -303,7 +307,7 @@ def test_ensemble_ops_do_not_grow_with_the_number_of_members(cnn):
     counts = []
     for N in (2, 4):  # (N = 1 acts without a draw: composite_action skips p_select)
         ens = tiny(N, cnn)
-        opt = R.make_optimizer(ens, "adam", 1e-3)
+        opt = make_optimizer(ens, "adam", 1e-3)
         R.dqn_update(ens, opt, batch(cnn, B=4), 0.99, 10.0)
 
         class Count(torch.overrides.TorchFunctionMode):
