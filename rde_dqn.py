@@ -4,6 +4,8 @@ Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning vi
 2023. N DQN agents share one replay buffer, are reset one at a time (Sec. 3.1) and are composed into the single agent
 that acts: with probability epsilon a random action, otherwise each member's greedy action is scored by the Q-network
 of the member reset longest ago and one is sampled by Eq. 2 (Sec. 3.2). Algorithm 1 is the training loop in `main`.
+The RDE section (selection_probs, draw_member, num_updates_due, num_resets_due, members_due, oldest_member) lifts
+out whole into a single-agent codebase: docs/porting.md.
 
     python rde_dqn.py --env MiniGrid-FourRooms-v0 --replay-ratio 0.5          # RDE+DQN (N=2)
     python rde_dqn.py --env Pong --replay-ratio 4 --num-members 1            # SR+DQN
@@ -300,7 +302,8 @@ class ReplayBuffer:
 
 
 # ---------------------------------------------------------------------------------------------
-# RDE (Sec. 3), pure functions: Eq. 2's selection and Alg. 1's schedule (the same in every script), one member's reset.
+# RDE: the selection of Eq. 2 and the reset schedule of Alg. 1 (Sec. 3), as pure functions of plain values (tensors
+# and counts) that batched or per-member code calls alike: this section lifts out whole (docs/porting.md).
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|). Departs from the printed
     temperature beta / max Q, which scales with Q, flips sign when max Q < 0 and divides by zero at beta = 0
@@ -309,49 +312,66 @@ def selection_probs(q_values, beta):
     return torch.softmax(beta * (q_values / scale), dim=-1)
 
 
-def exact_ratio(replay_ratio):
-    """The replay ratio as an exact fraction (0.3333333333333333 is 1/3): 3e5 env steps owe exactly 1e5 updates."""
-    return Fraction(replay_ratio).limit_denominator(10**6)
+def draw_member(p_select, resets_done, generator=None):
+    """The member whose proposal acts (Sec. 3.2), drawn from p_select [N]: uniform before the first reset (no member is
+    older) or if a critic diverged to NaN (the loop then stops the run). Returns the p_select used [N] and index [1]."""
+    p_select = torch.where(p_select.isfinite().all() & (resets_done > 0), p_select, 1 / p_select.shape[-1])
+    return p_select, torch.multinomial(p_select, 1, generator=generator)
 
 
-def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1), in integers."""
-    rr = exact_ratio(replay_ratio)
-    return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
+def num_updates_due(env_steps_done, learning_starts, replay_ratio):
+    """Gradient steps owed once env_steps_done env steps are done (1 after the first; CleanRL's global_step + 1): RR
+    per step once learning starts (Alg. 1), exact for any ratio (1/3, given as 0.333..., owes 1e5 in 3e5 steps)."""
+    from fractions import Fraction  # here, so that the section needs no import but torch's
+    rr = Fraction(replay_ratio).limit_denominator(10**6)
+    return max(0, (env_steps_done - learning_starts) * rr.numerator // rr.denominator)
 
 
-def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
-    """Resets owed after `global_step` env steps: one every T_reset / (N * RR) env steps from step 0
-    (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
-    if reset_interval == 0:
-        return 0
-    rr = exact_ratio(replay_ratio)
-    return global_step * num_members * rr.numerator // (rr.denominator * reset_interval)
+def num_resets_due(env_steps_done, reset_interval, num_members, replay_ratio):
+    """Resets owed once env_steps_done env steps are done: one every T_reset / (N * RR) env steps from step 0
+    (Sec. 4.1: T_reset counts gradient steps of one member), exact as num_updates_due. reset_interval 0: never."""
+    from fractions import Fraction
+    rr = Fraction(replay_ratio).limit_denominator(10**6)
+    return env_steps_done * num_members * rr.numerator // (rr.denominator * reset_interval) if reset_interval else 0
 
 
-def oldest_member(num_resets, num_members):
-    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N."""
-    return num_resets % num_members
+def members_due(env_steps_done, resets_done, reset_interval, num_members, replay_ratio):
+    """Alg. 1's 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': the members to reset now, in order,
+    after resets_done resets; the j-th reset (from 0) renews member j % N, the oldest one."""
+    due = num_resets_due(env_steps_done, reset_interval, num_members, replay_ratio)
+    return [j % num_members for j in range(resets_done, due)]
 
 
+def oldest_member(resets_done, num_members):
+    """The member reset longest ago (Sec. 3.2), whose critic scores the proposals: after the j-th reset it is j % N."""
+    return resets_done % num_members
+
+
+# ----------------------------------------------------------- the RDE section at work on this script's ensemble and loop
 def reset_member(ens, optimizer, k, depth):
     """Alg. 1, 'Reset theta_k' to a depth (Sec. 4.1): member k's last `depth` layers, target and optimizer state."""
     ens.init_member(k, depth)
     optimizer.reset_member(k, [p for layer in ens.q.layers[::-1][:depth] for p in layer.parameters()])
 
 
+def reset_due(ens, optimizer, loop, reset_interval, replay_ratio, depth, log):
+    """Every reset due by env step loop.global_step (members_due), each logged."""
+    for k in members_due(loop.global_step, loop.num_resets, reset_interval, ens.num_members, replay_ratio):
+        reset_member(ens, optimizer, k, depth)
+        loop.num_resets += 1
+        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
+                  f"reset member {k}")
+
+
 @torch.no_grad()
 def composite_action(ens, obs, beta, num_resets, generator=None):
-    """Alg. 1 for DQN: each member's greedy a^i, scored by the oldest member's Q, one sampled with p_select (Eq. 2)."""
+    """Alg. 1 for DQN: each member's greedy a^i, scored by the oldest member's Q, one drawn with p_select (Eq. 2)."""
     q = ens.q(obs).squeeze(1)  # [N, A]: one batched forward gives every member's Q
     proposals = q.argmax(dim=-1)  # [N]
     if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
         return proposals, torch.zeros(1, dtype=torch.long, device=q.device)
-    p_select = selection_probs(q[oldest_member(num_resets, ens.num_members), proposals], beta)
-    # Uniform before the first reset (no member is older than another), and where a diverged Q's NaN would reach
-    # multinomial (on CUDA: a device assert; RunLog.episode stops the run).
-    p_select = torch.where(p_select.isfinite().all() & (num_resets > 0), p_select, 1 / len(p_select))
-    chosen = torch.multinomial(p_select, 1, generator=generator)
+    q_oldest = q[oldest_member(num_resets, ens.num_members), proposals]  # [N]: the oldest's Q of each proposal
+    _, chosen = draw_member(selection_probs(q_oldest, beta), num_resets, generator)
     return proposals[chosen], chosen
 
 
@@ -445,7 +465,7 @@ def main(argv=None):
     atari = args.family == "atari"
     env, eval_env = make_env(args.env_id, args.family), make_env(args.env_id, args.family)
     obs_shape, num_actions, N = env.observation_space.shape, int(env.action_space.n), args.num_members
-    depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, exact_ratio(args.replay_ratio)
+    depth, rr = NUM_LAYERS if args.reset_depth == "all" else args.reset_depth, args.replay_ratio
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_shape, num_actions, args.hidden_size, cnn=atari).to(device)
     optimizer = {"adam": EnsembleAdam, "rmsprop": EnsembleRMSprop}[args.optimizer](ens.q.parameters(), args.lr)
@@ -519,16 +539,6 @@ def main(argv=None):
     env.close()
     eval_env.close()
     return log.run_dir
-
-
-def reset_due(ens, optimizer, loop, reset_interval, rr, depth, log):
-    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
-    while loop.num_resets < num_resets_due(loop.global_step, reset_interval, ens.num_members, rr):
-        k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
-        reset_member(ens, optimizer, k, depth)
-        loop.num_resets += 1
-        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
-                  f"reset member {k}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -713,9 +723,8 @@ def save_model(path, ens, args):
 
 # ----------------------------------------------------------------------------- the same in every script
 def resumed(p, args, script, parse_args):
-    """--resume RUN_DIR: the run's own command line (config.json's argv) parsed again, every check included, with
-    --cuda and --progress-bar from today's. Refused in one line: other flags today, a run recorded without its command
-    line, and one whose command line now gives values other than config.json's (a default changed since)."""
+    """--resume RUN_DIR: config.json's argv parsed again, every check included, with today's --cuda and --progress-bar.
+    Refused in one line: other flags today, no recorded argv, or argv now giving values other than config.json's."""
     defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
     today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
     if today:
@@ -780,9 +789,8 @@ def claim_run_dir(args, device):
 
 
 class RunLog:
-    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, each row
-    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines above it. On --resume
-    every CSV is checked, then each is cut to the bytes the checkpoint counts (loop.log_bytes)."""
+    """progress.csv (a row per training episode), evals.csv and resets.csv, each row flushed as written; TensorBoard
+    (--tensorboard); the bar and the lines above it. On --resume each CSV is cut to the bytes the checkpoint counts."""
 
     def __init__(self, args, device, loop, fields, stats, title):
         try:
@@ -866,9 +874,8 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 
 def fit_threads(seen=None):
-    """torch's CPU threads, the cores that /proc/stat's busy ticks since the look `seen`, less this process's own time,
-    leave free (torch's one per core spins against a busy process: docs/speed.md measures it). A run starts
-    on one thread, so that runs started together do not each see idle cores. Returns this look, for the next."""
+    """torch's CPU threads: the cores left free by other processes' busy ticks in /proc/stat since the look `seen`
+    (docs/speed.md: torch's one per core spins against a busy process). A run starts on one; returns this look."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")

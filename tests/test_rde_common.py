@@ -97,6 +97,18 @@ def test_reset_order_and_timing(R, N, rr, interval, expected_steps):
     assert [m for _, m in resets] == [j % N for j in range(len(resets))]  # members 0, 1, ..., N-1, 0, ...
 
 
+@pytest.mark.parametrize("N, rr, interval", [(2, 1.0, 400), (3, 2.0, 100), (1, 0.5, 50)])
+def test_members_due_names_each_reset_s_member_in_order_as_the_loop_steps(R, N, rr, interval):
+    """The loop's call, members_due(steps done, resets done, ...), at every step: the (step, member) of reset_steps."""
+    out, done = [], 0
+    for step in range(1, 1001):
+        for k in R.members_due(step, done, interval, N, rr):
+            assert k == R.oldest_member(done, N)  # the member reset is always the oldest
+            out.append((step, k))
+            done += 1
+    assert out == reset_steps(R, 1000, interval, N, rr) and len(out) > 3
+
+
 def test_reset_interval_zero_means_never(R):
     assert reset_steps(R, 1000, 0, 2, 4.0) == []
 
@@ -117,7 +129,6 @@ def test_any_rational_replay_ratio_is_exact(R, rr):
     from fractions import Fraction
     exact = Fraction(rr) if isinstance(rr, str) else Fraction(rr).limit_denominator(1000)
     rr = float(Fraction(rr)) if isinstance(rr, str) else rr
-    assert R.exact_ratio(rr) == exact
     for steps in (3, 30, 300_000, 1_000_000):
         assert R.num_updates_due(steps, 0, rr) == math.floor(steps * exact)
     if exact == Fraction(1, 3):
@@ -231,8 +242,8 @@ def test_ensemble_adam_refuses_a_state_of_other_parameters(R):
 
 # ----------------------------------------------------------------------------- the copies stay copies
 @pytest.mark.parametrize("name", ["Parser", "usage_error", "number", "method_name", "did_you_mean", "EnsembleAdam",
-                                  "selection_probs", "exact_ratio", "num_updates_due", "num_resets_due",
-                                  "oldest_member", "resumed", "claim_run_dir", "read_checkpoint", "RunLog",
+                                  "selection_probs", "draw_member", "num_updates_due", "num_resets_due",
+                                  "members_due", "oldest_member", "resumed", "claim_run_dir", "read_checkpoint", "RunLog",
                                   "fit_threads"])
 def test_the_shared_pieces_are_the_same_in_every_script(name):
     """The single-file style repeats these in each script; a fix made in one copy must reach the others."""
