@@ -1,10 +1,9 @@
 """RDE+WCSAC: Reset with Deep Ensemble agents on top of Worst-Case SAC, for safe RL.
 
-Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents",
-NeurIPS 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC plus a Gaussian safety critic whose CVaR, Eq. 1,
-is kept under a cost limit by a Lagrange multiplier) share one replay buffer, are reset one at a time (Sec. 3.1) and
-act as one agent by p_safe = kappa * p_select + (1 - kappa) * p_select^c (Eq. 2 on the oldest member's reward Q,
-Eq. 3 on its CVaR). Algorithm 1 is the training loop in `main`. The paper's tasks need bash setup_safety.sh first:
+Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents", NeurIPS
+2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC with a Gaussian safety critic whose CVaR, Eq. 1, a Lagrange
+multiplier keeps under a cost limit) share a buffer, are reset in turn (Sec. 3.1) and act as one by p_safe = kappa
+p_select + (1 - kappa) p_select^c (Eq. 2 on the oldest member's Q, Eq. 3 on its CVaR). After bash setup_safety.sh:
 
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
@@ -33,7 +32,6 @@ import torch
 import torch.nn as nn
 from torch.optim.adam import adam  # torch.optim.Adam's functional form
 from tqdm import tqdm
-
 os.environ.setdefault("MUJOCO_GL", "disable")  # nothing is rendered; avoids GLFW's display warning
 
 
@@ -85,7 +83,6 @@ def arguments():
     g("--exp-name", default="rde_wcsac", help="name used in the default run folder")
     g("--seed", type=number(int, 0, 2**32 - 1), default=1, help="seed of python, numpy, torch and the environment")
     g("--cuda", action=on_off, default=True, help="use CUDA if available")
-    g("--torch-deterministic", action=on_off, default=True, help="set torch.backends.cudnn.deterministic")
     g("--total-timesteps", type=number(int, 1), default=2_000_000, help="env steps (Table 9: 100 epochs of 20000)")
     g = p.add_argument_group("WCSAC (defaults: Table 9)").add_argument
     g("--learning-starts", type=count, default=500, help="initial steps of uniform random actions")
@@ -102,10 +99,9 @@ def arguments():
     g("--lambda-init", type=positive, default=math.log(2), help="initial Lagrange multiplier (WCSAC's softplus(0))")
     g("--lambda-lr", type=positive, help="the multiplier's Adam learning rate; None: 50 x --lr (WCSAC's lr_s 50)")
     g("--damping", type=number(), default=10.0, help="WCSAC's damp_s: penalty (lambda - damp_s mean(d - CVaR)) CVaR")
-    g("--cost-control", choices=COST_CONTROLS, default="wcsac", help="what holds the cost to the limit (not the "
-      "paper's but wcsac): wcsac, as WCSAC's code; clip: its penalty max(0, lambda - damp), never a reward for cost "
-      "(ours); ensemble: clip, on the members' largest CVaR (ours: RDE's members as a pessimistic estimate); pid: "
-      "lambda from a PID on the episodes' real cost, no damping (Stooke, Achiam, Abbeel, ICML 2020, Alg. 2)")
+    g("--cost-control", choices=COST_CONTROLS, default="wcsac", help="wcsac: WCSAC's code; clip: its penalty max(0, "
+      "lambda - damp), no reward for cost (ours); ensemble: clip on the members' largest CVaR (ours: RDE's members as "
+      "a pessimistic estimate); pid: lambda by a PID on the episodes' real cost (Stooke et al., ICML 2020, Alg. 2)")
     g("--pid-gains", type=number(float, 0), nargs=3, default=[0.1, 0.01, 0.0], metavar=("KP", "KI", "KD"),
       help="--cost-control pid's gains, on the episode's cost minus --cost-limit (ours, untuned)")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
@@ -129,18 +125,15 @@ def arguments():
     return p
 
 
-# ---------------------------------------------------------------------------------------------
-# Networks, batched over the ensemble: weights [N, (2,) in, out], one product per layer for all
-# members. Every member's parameters are drawn by `init_member`, so a reset re-draws one slice.
+# ---------------- networks, batched over the ensemble: weights [N, (2,) in, out], one product per layer for all members
 class EnsembleLinear(nn.Module):
     """A linear layer per member: y[k] = x[k] @ W[k] + b[k]; x may omit the member dims."""
-
     def __init__(self, ens_shape, in_features, out_features):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(*ens_shape, in_features, out_features))
         self.bias = nn.Parameter(torch.empty(*ens_shape, 1, out_features))
 
-    def init_member(self, k):
+    def init_member(self, k):  # every member's parameters are drawn here, so a reset re-draws one slice
         bound = 1 / math.sqrt(self.weight.shape[-2])  # nn.Linear's default initialisation
         self.weight[k].uniform_(-bound, bound)  # in place: the optimizer keeps holding this tensor
         self.bias[k].uniform_(-bound, bound)
@@ -163,33 +156,18 @@ def forward_mlp(layers, x, member=None):
     return output(x, member)
 
 
-VAR_MIN, VAR_MAX = 1e-8, 1e8  # WCSAC's bounds on the variance of the discounted cost
-
-
-def cvar_weight(risk_level):
-    """pdf(Phi^-1(alpha_risk)) / alpha_risk of Eq. 1: CVaR = Q_c + weight * sqrt(V_c). 0 at alpha_risk = 1."""
-    normal = torch.distributions.Normal(torch.tensor(0.0, dtype=torch.float64), 1.0)
-    z = normal.icdf(torch.tensor(risk_level, dtype=torch.float64))
-    return float(normal.log_prob(z).exp() / risk_level)
-
-
 class Ensemble(nn.Module):
-    """N WCSAC agents: tanh-Gaussian actors, twin reward critics, safety critics (WCSAC's nets of the discounted cost's
-    mean Q_c and variance V_c, stacked as twins), their targets, temperatures, multipliers lambda = softplus(raw)."""
-
+    """N WCSAC agents: tanh-Gaussian actors, twin critics, safety critics (twin Q_c, V_c), targets, alpha, lambda."""
     def __init__(self, num_members, obs_dim, act_dim, hidden, action_low, action_high, alpha_init, lambda_init,
                  risk_level, cost_control="wcsac"):
         super().__init__()
         self.num_members, self.alpha_init, self.cost_control = num_members, alpha_init, cost_control
         self.lambda_init, self.cvar_weight = math.log(math.expm1(lambda_init)), cvar_weight(risk_level)  # raw
-        sizes = [obs_dim + act_dim, hidden, hidden, 1]
+        sizes, twins = [obs_dim + act_dim, hidden, hidden, 1], (num_members, 2)  # twins: dim 1
         self.actor = mlp((num_members,), [obs_dim, hidden, hidden, 2 * act_dim])  # mean and log-std
-        self.critic, self.critic_target = mlp((num_members, 2), sizes), mlp((num_members, 2), sizes)  # twins: dim 1
-        self.safety, self.safety_target = mlp((num_members, 2), sizes), mlp((num_members, 2), sizes)  # Q_c, V_c
-        self.critic_target.requires_grad_(False)
-        self.safety_target.requires_grad_(False)
-        self.log_alpha = nn.Parameter(torch.empty(num_members))
-        self.lagrange = nn.Parameter(torch.empty(num_members))  # raw: lambda = softplus(raw)
+        self.critic, self.critic_target = mlp(twins, sizes), mlp(twins, sizes).requires_grad_(False)
+        self.safety, self.safety_target = mlp(twins, sizes), mlp(twins, sizes).requires_grad_(False)  # Q_c, V_c
+        self.log_alpha, self.lagrange = nn.Parameter(torch.empty(num_members)), nn.Parameter(torch.empty(num_members))
         self.register_buffer("pid", torch.zeros(3, num_members))  # --cost-control pid: I, last J_c, lambda
         self.register_buffer("action_scale", torch.as_tensor((action_high - action_low) / 2, dtype=torch.float32))
         self.register_buffer("action_bias", torch.as_tensor((action_high + action_low) / 2, dtype=torch.float32))
@@ -203,11 +181,10 @@ class Ensemble(nn.Module):
             layer.init_member(k)
         for target, source in self.target_pairs():
             target[k] = source[k]
-        self.log_alpha[k] = math.log(self.alpha_init)
-        self.lagrange[k] = self.lambda_init
+        self.log_alpha[k], self.lagrange[k] = math.log(self.alpha_init), self.lambda_init
         self.pid[0::2, k] = 0.0  # its PID's integral and lambda; the last episode's cost stays (the composite's)
 
-    def multiplier(self):  # the Lagrange multipliers lambda [N]
+    def multiplier(self):  # the Lagrange multipliers lambda [N]: softplus(lagrange), or the PID's
         return self.pid[2] if self.cost_control == "pid" else nn.functional.softplus(self.lagrange)
 
     def target_pairs(self):
@@ -219,27 +196,23 @@ class Ensemble(nn.Module):
         mean, log_std = forward_mlp(self.actor, obs).chunk(2, dim=-1)
         log_std = -5 + 0.5 * (2 - -5) * (torch.tanh(log_std) + 1)  # squashed into [-5, 2], as CleanRL's SAC
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
-        x = mean + log_std.exp() * noise
-        y = torch.tanh(x)
+        y, scale, bias = torch.tanh(mean + log_std.exp() * noise), self.action_scale, self.action_bias
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-                    - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)).sum(-1)  # tanh change of variables
-        scale, bias = self.action_scale, self.action_bias
+                    - torch.log(scale * (1 - y.pow(2)) + 1e-6)).sum(-1)  # tanh change of variables
         return y * scale + bias, log_prob, torch.tanh(mean) * scale + bias
 
-    @staticmethod
-    def pairs(obs, action):
-        """The critics' input from obs [B, obs] and actions [B, A] or [N, B, A] ([N, 1, B, in]: twins share them)."""
+    def twin_forward(self, nets, obs, action, member):
+        """Twin nets at obs [B, obs] and actions [B, A] or [N, B, A] (input [N, 1, B, in]: twins share them)."""
         x = torch.cat([obs.expand(*action.shape[:-1], obs.shape[-1]), action], dim=-1)
-        return x.unsqueeze(1) if x.dim() == 3 else x
+        return forward_mlp(nets, x.unsqueeze(1) if x.dim() == 3 else x, member).squeeze(-1)
 
     def q(self, obs, action, target=False, member=None):
         """Twin Q-values [N, 2, B] of obs [B, obs] and actions [B, A] or [N, B, A]; `member`: its alone, [2, B]."""
-        return forward_mlp(self.critic_target if target else self.critic, self.pairs(obs, action), member).squeeze(-1)
+        return self.twin_forward(self.critic_target if target else self.critic, obs, action, member)
 
     def qc(self, obs, action, target=False, member=None):
         """Mean Q_c and variance V_c of the discounted cost, each [N, B] ([B] with `member`), as `q`."""
-        out = forward_mlp(self.safety_target if target else self.safety, self.pairs(obs, action), member)
-        mean, var = out.squeeze(-1).unbind(-2)
+        mean, var = self.twin_forward(self.safety_target if target else self.safety, obs, action, member).unbind(-2)
         # WCSAC clamps softplus(.) to [1e-8, 1e8]; adding the floor instead keeps the gradient alive below it.
         return mean, (nn.functional.softplus(var) + VAR_MIN).clamp_max(VAR_MAX)
 
@@ -299,13 +272,11 @@ class EnsembleAdam:
 
 
 def make_optimizers(ens, lr, lambda_lr):
-    return {"actor": EnsembleAdam(ens.actor.parameters(), lr), "critic": EnsembleAdam(ens.critic.parameters(), lr),
-            "safety": EnsembleAdam(ens.safety.parameters(), lr), "alpha": EnsembleAdam([ens.log_alpha], lr),
-            "lambda": EnsembleAdam([ens.lagrange], lambda_lr)}
+    return {**{name: EnsembleAdam(getattr(ens, name).parameters(), lr) for name in ("actor", "critic", "safety")},
+            "alpha": EnsembleAdam([ens.log_alpha], lr), "lambda": EnsembleAdam([ens.lagrange], lambda_lr)}
 
 
-# ---------------------------------------------------------------------------------------------
-# Replay buffer: a row per transition (obs, action, reward, cost, next_obs, terminated), on the training device.
+# ----------------- replay buffer: a row per transition (obs, action, reward, cost, next_obs, terminated), on the device
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, 1, obs_dim, 1]
@@ -324,14 +295,49 @@ class ReplayBuffer:
 
 
 # ---------------------------------------------------------------------------------------------
-# RDE: the schedule of Alg. 1, the selection of Eq. 2 and Eq. 3 and the reset of one member (Sec. 3,
-# Sec. 5). Pure functions of their arguments; rde_sac.py and rde_dqn.py carry the same copies.
+# RDE: the selection of Eq. 2 and the reset schedule of Alg. 1 (Sec. 3), as pure functions of plain values (tensors
+# and counts) that batched or per-member code calls alike: this section lifts out whole (docs/porting.md).
 def selection_probs(q_values, beta):
     """p_select of Eq. 2 over the last dim (the N proposals): softmax(beta * Q / max|Q|). Departs from the printed
     temperature beta / max Q, which scales with Q, flips sign when max Q < 0 and divides by zero at beta = 0
     (docs/departures.md); over max|Q| (Eq. 3's absolute value) it is scale-free, order-preserving and finite."""
     scale = q_values.abs().amax(dim=-1, keepdim=True).clamp_min(torch.finfo(q_values.dtype).tiny)
     return torch.softmax(beta * (q_values / scale), dim=-1)
+
+
+def draw_member(p_select, resets_done, generator=None):
+    """The member whose proposal acts (Sec. 3.2), drawn from p_select [N]: uniform before the first reset (no member is
+    older) or if a critic diverged to NaN (the loop then stops the run). Returns the p_select used [N] and index [1]."""
+    p_select = torch.where(p_select.isfinite().all() & (resets_done > 0), p_select, 1 / p_select.shape[-1])
+    return p_select, torch.multinomial(p_select, 1, generator=generator)
+
+
+def num_updates_due(env_steps_done, learning_starts, replay_ratio):
+    """Gradient steps owed once env_steps_done env steps are done (1 after the first; CleanRL's global_step + 1): RR
+    per step once learning starts (Alg. 1), exact for any ratio (1/3, given as 0.333..., owes 1e5 in 3e5 steps)."""
+    from fractions import Fraction  # here, so that the section needs no import but torch's
+    rr = Fraction(replay_ratio).limit_denominator(10**6)
+    return max(0, (env_steps_done - learning_starts) * rr.numerator // rr.denominator)
+
+
+def num_resets_due(env_steps_done, reset_interval, num_members, replay_ratio):
+    """Resets owed once env_steps_done env steps are done: one every T_reset / (N * RR) env steps from step 0
+    (Sec. 4.1: T_reset counts gradient steps of one member), exact as num_updates_due. reset_interval 0: never."""
+    from fractions import Fraction
+    rr = Fraction(replay_ratio).limit_denominator(10**6)
+    return env_steps_done * num_members * rr.numerator // (rr.denominator * reset_interval) if reset_interval else 0
+
+
+def members_due(env_steps_done, resets_done, reset_interval, num_members, replay_ratio):
+    """Alg. 1's 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': the members to reset now, in order,
+    after resets_done resets; the j-th reset (from 0) renews member j % N, the oldest one."""
+    due = num_resets_due(env_steps_done, reset_interval, num_members, replay_ratio)
+    return [j % num_members for j in range(resets_done, due)]
+
+
+def oldest_member(resets_done, num_members):
+    """The member reset longest ago (Sec. 3.2), whose critic scores the proposals: after the j-th reset it is j % N."""
+    return resets_done % num_members
 
 
 def safe_selection_probs(q_values, cvar_values, beta, kappa):
@@ -341,36 +347,21 @@ def safe_selection_probs(q_values, cvar_values, beta, kappa):
     return kappa * selection_probs(q_values, beta) + (1 - kappa) * selection_probs(-cvar_values, beta)
 
 
-def exact_ratio(replay_ratio):
-    """The replay ratio as an exact fraction (0.3333333333333333 is 1/3): 3e5 env steps owe exactly 1e5 updates."""
-    return Fraction(replay_ratio).limit_denominator(10**6)
-
-
-def num_updates_due(global_step, learning_starts, replay_ratio):
-    """Gradient steps owed after `global_step` env steps: RR per step once learning starts (Alg. 1), in integers."""
-    rr = exact_ratio(replay_ratio)
-    return max(0, (global_step - learning_starts) * rr.numerator // rr.denominator)
-
-
-def num_resets_due(global_step, reset_interval, num_members, replay_ratio):
-    """Resets owed after `global_step` env steps: one every T_reset / (N * RR) env steps from step 0
-    (Sec. 4.1: T_reset counts gradient steps of one member). reset_interval 0 means never."""
-    if reset_interval == 0:
-        return 0
-    rr = exact_ratio(replay_ratio)
-    return global_step * num_members * rr.numerator // (rr.denominator * reset_interval)
-
-
-def oldest_member(num_resets, num_members):
-    """The member reset longest ago (Sec. 3.2): after the j-th reset (of member (j-1) % N) it is j % N."""
-    return num_resets % num_members
-
-
+# ----------------------------------------------------------- the RDE section at work on this script's ensemble and loop
 def reset_member(ens, optimizers, k):
     """Alg. 1, 'Reset theta_k': member k as freshly built (networks, targets, temperature, multiplier, Adam's state)."""
     ens.init_member(k)
     for opt in optimizers.values():
         opt.reset_member(k)
+
+
+def reset_due(ens, optimizers, loop, reset_interval, replay_ratio, log):
+    """Every reset due by env step loop.global_step (members_due), each logged."""
+    for k in members_due(loop.global_step, loop.num_resets, reset_interval, ens.num_members, replay_ratio):
+        reset_member(ens, optimizers, k)
+        loop.num_resets += 1
+        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
+                  f"reset member {k}")
 
 
 @torch.no_grad()
@@ -381,37 +372,36 @@ def composite_action(ens, obs, beta, kappa, num_resets, deterministic=False, gen
     proposals = (mean if deterministic else sampled).squeeze(1)  # [N, A]
     if ens.num_members == 1:  # p_select = [1]: the one proposal is the action, nothing to draw
         return proposals[0], torch.zeros(1, dtype=torch.long, device=obs.device)
-    if num_resets == 0:
-        p_select = torch.full((ens.num_members,), 1 / ens.num_members, device=obs.device)
-    else:
-        oldest = oldest_member(num_resets, ens.num_members)
-        q = ens.q(obs, proposals, member=oldest).min(dim=0).values
-        p_select = safe_selection_probs(q, ens.cvar(obs, proposals, member=oldest), beta, kappa)
-        # A diverged critic's NaN must not reach multinomial (on CUDA: a device assert); RunLog.episode stops the run.
-        p_select = torch.where(p_select.isfinite().all(), p_select, 1 / len(q))
-    chosen = torch.multinomial(p_select, 1, generator=generator)
+    oldest = oldest_member(num_resets, ens.num_members)
+    q = ens.q(obs, proposals, member=oldest).min(dim=0).values
+    p_safe = safe_selection_probs(q, ens.cvar(obs, proposals, member=oldest), beta, kappa)
+    _, chosen = draw_member(p_safe, num_resets, generator)
     return proposals[chosen].squeeze(0), chosen
 
 
-# ---------------------------------------------------------------------------------------------
-# WCSAC's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N').
-# Every loss is [N] (one per member); shapes are [N, B] throughout, never [B, B].
+# ------------------------ WCSAC's update for all members at once, on one shared minibatch (Alg. 1, 'Update theta_1..N')
+VAR_MIN, VAR_MAX = 1e-8, 1e8  # WCSAC's bounds on the variance of the discounted cost
+STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
+EVALS = ["return_mean", "return_std", "cost_mean", "cost_std", "discounted_cost", "critic_qc", "critic_cvar"]
+
+
+def cvar_weight(risk_level):
+    """pdf(Phi^-1(alpha_risk)) / alpha_risk of Eq. 1: CVaR = Q_c + weight * sqrt(V_c). 0 at alpha_risk = 1."""
+    normal = torch.distributions.Normal(torch.tensor(0.0, dtype=torch.float64), 1.0)
+    return float(normal.log_prob(normal.icdf(torch.tensor(risk_level, dtype=torch.float64))).exp() / risk_level)
+
+
 def cost_budget(cost_limit, gamma, episode_length):
-    """Per-step discounted budget d of WCSAC's code (from Safety Starter Agents' SAC-Lagrangian): the episode's limit
-    spread evenly over its T steps, d = cost_limit * (1 - gamma^T) / (1 - gamma) / T (cost_limit at gamma = 1)."""
-    discounted_steps = episode_length if gamma == 1 else (1 - gamma ** episode_length) / (1 - gamma)
-    return cost_limit * discounted_steps / episode_length
+    """WCSAC's per-step budget d (from Safety Starter Agents' SAC-Lagrangian): limit (1 - gamma^T) / (1 - gamma) / T."""
+    return cost_limit * (episode_length if gamma == 1 else (1 - gamma ** episode_length) / (1 - gamma)) / episode_length
 
 
 def cost_targets(cost, next_qc, next_vc, qc, gamma, not_done):
-    """WCSAC's distributional TD targets for C = c + gamma C': mean c + gamma Q_c'; variance
-    E[C^2] - Q_c^2 = c^2 + 2 gamma c Q_c' + gamma^2 V_c' + gamma^2 Q_c'^2 - Q_c^2, clamped to [1e-8, 1e8].
-    Departs from WCSAC's code, which masks only the mean at termination: both are masked here, since
-    after a true termination C' = 0 (the variance target is then c^2 - Q_c^2)."""
+    """WCSAC's TD targets of C = c + gamma C': mean c + gamma Q_c', variance E[C^2] - Q_c^2 = c^2 + 2 gamma c Q_c' +
+    gamma^2 (V_c' + Q_c'^2) - Q_c^2, clamped. Both masked at termination (C' = 0); WCSAC's code masks only the mean."""
     next_qc, next_vc = not_done * next_qc, not_done * next_vc
-    mean = cost + gamma * next_qc
     var = cost.pow(2) + 2 * gamma * cost * next_qc + gamma ** 2 * next_vc + gamma ** 2 * next_qc.pow(2) - qc.pow(2)
-    return mean, var.clamp(VAR_MIN, VAR_MAX)
+    return cost + gamma * next_qc, var.clamp(VAR_MIN, VAR_MAX)
 
 
 def gaussian_w2(mean, var, target_mean, target_var):
@@ -426,36 +416,30 @@ def critic_loss(ens, batch, gamma):
     with torch.no_grad():
         next_action, next_log_prob, _ = ens.act(next_obs)
         next_q = ens.q(next_obs, next_action, target=True).min(dim=1).values  # [N, B]
-        alpha = ens.log_alpha.exp().unsqueeze(-1)
         # Bootstrap through time-limit truncation: only true termination stops the return.
-        target = reward + gamma * (1 - terminated) * (next_q - alpha * next_log_prob)
+        target = reward + gamma * (1 - terminated) * (next_q - ens.log_alpha.exp().unsqueeze(-1) * next_log_prob)
         next_qc, next_vc = ens.qc(next_obs, next_action, target=True)
-    q = ens.q(obs, action)  # [N, 2, B]
-    qc, vc = ens.qc(obs, action)  # [N, B] each
-    qc_target, vc_target = cost_targets(cost, next_qc, next_vc, qc.detach(), gamma, 1 - terminated)
-    qc_loss = gaussian_w2(qc, vc, qc_target, vc_target).mean(dim=-1)
+    q, (qc, vc) = ens.q(obs, action), ens.qc(obs, action)  # [N, 2, B]; [N, B] each
+    qc_loss = gaussian_w2(qc, vc, *cost_targets(cost, next_qc, next_vc, qc.detach(), gamma, 1 - terminated)).mean(-1)
     cvar = (qc + ens.cvar_weight * vc.sqrt()).detach()  # [N, B]: CVaR of the buffer's (s, a)
     return (q - target.unsqueeze(1)).pow(2).mean(dim=-1).sum(dim=-1), q.mean(dim=(1, 2)), qc_loss, cvar
 
 
 def actor_alpha_loss(ens, obs, target_entropy, damp=0.0):
-    """WCSAC's actor: max Q + entropy - (lambda - damp) CVaR(s, pi(s)), damp [N] the damping term of its code (a weaker
-    penalty while the buffer's CVaR is under budget, a stronger one over); SAC's temperature. --cost-control clip and
-    ensemble clip the penalty at 0; ensemble takes the largest of all members' CVaR at each member's action."""
+    """WCSAC's actor: max Q + entropy - (lambda - damp) CVaR(s, pi(s)), damp [N] its code's damping (weaker while the
+    buffer's CVaR is under budget, stronger over); SAC's temperature. --cost-control clip, ensemble: penalty >= 0."""
     action, log_prob, _ = ens.act(obs)
     ens.critic.requires_grad_(False)  # the actor loss trains the actor only
     ens.safety.requires_grad_(False)
     q = ens.q(obs, action).min(dim=1).values  # [N, B]
-    cvar = ens.cvar(obs, action) if ens.cost_control != "ensemble" else torch.stack(  # [N, B]; rolled: CVaR_k(s, a_j)
+    cvar = ens.cvar(obs, action) if ens.cost_control != "ensemble" else torch.stack(  # [N, B]; max_k CVaR_k(s, a_j)
         [ens.cvar(obs, action.roll(j, 0)).roll(-j, 0) for j in range(ens.num_members)]).max(dim=0).values
     ens.critic.requires_grad_(True)
     ens.safety.requires_grad_(True)
-    alpha = ens.log_alpha.exp().detach().unsqueeze(-1)
-    penalty = ens.multiplier().detach() - damp
+    alpha, penalty = ens.log_alpha.exp().detach().unsqueeze(-1), ens.multiplier().detach() - damp
     penalty = penalty if ens.cost_control == "wcsac" else penalty.clamp(min=0)
-    actor_loss = (alpha * log_prob - q + penalty.unsqueeze(-1) * cvar).mean(dim=-1)
-    alpha_loss = -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1)
-    return actor_loss, alpha_loss
+    return ((alpha * log_prob - q + penalty.unsqueeze(-1) * cvar).mean(dim=-1),  # the actor's loss, the temperature's
+            -(ens.log_alpha.unsqueeze(-1) * (log_prob.detach() + target_entropy)).mean(dim=-1))
 
 
 def lambda_loss(ens, cvar, budget):
@@ -463,43 +447,37 @@ def lambda_loss(ens, cvar, budget):
     return (ens.multiplier().unsqueeze(-1) * (budget - cvar)).mean(dim=-1)
 
 
+def optimize(loss, *optimizers):  # one backward pass of the members' summed losses, then each optimizer's step
+    for opt in optimizers:
+        opt.zero_grad()
+    loss.backward()
+    for opt in optimizers:
+        opt.step()
+
+
 def multiplier_step(ens, optimizer, cvar, budget):
     """One Adam step of the multipliers on lambda_loss, through softplus as in WCSAC's code (docs/departures.md)."""
-    optimizer.zero_grad()
-    lambda_loss(ens, cvar, budget).sum().backward()
-    optimizer.step()
+    optimize(lambda_loss(ens, cvar, budget).sum(), optimizer)
 
 
 def pid_step(pid, episode_cost, cost_limit, gains):
-    """--cost-control pid, after each episode (Stooke, Achiam, Abbeel, ICML 2020, Alg. 2) on its real cost J_c: the
-    integral I <- max(0, I + J_c - limit), lambda <- max(0, K_p (J_c - limit) + K_i I + K_d max(0, J_c - J_c')), J_c'
-    the last episode's. pid [3, N]: (I, J_c', lambda) of every member, in place; all see the composite agent's J_c."""
+    """--cost-control pid (Stooke, Achiam, Abbeel, ICML 2020, Alg. 2) on an episode's real cost J_c, e = J_c - limit:
+    I <- max(0, I + e), lambda <- max(0, K_p e + K_i I + K_d max(0, J_c - J_c')), in pid [3, N] = (I, J_c', lambda)."""
     kp, ki, kd = gains
     pid[0] = (pid[0] + episode_cost - cost_limit).clamp(min=0)
     pid[2] = (kp * (episode_cost - cost_limit) + ki * pid[0] + kd * (episode_cost - pid[1]).clamp(min=0)).clamp(min=0)
     pid[1] = episode_cost
 
 
-STATS = ["qf_loss", "qf_value", "actor_loss", "alpha_loss", "qc_loss", "cvar"]  # wcsac_update's, in progress.csv
-
-
 def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, damping=0.0):
-    """One gradient step of every member. Returns detached per-member STATS [6, N] (no host sync)."""
+    """One gradient step of every member: losses [N], shapes [N, B] (never [B, B]); STATS [6, N], with no host sync."""
     qf_loss, qf_value, qc_loss, cvar = critic_loss(ens, batch, gamma)
     if ens.cost_control == "ensemble":  # the members' largest CVaR of each of the buffer's (s, a)
         cvar = cvar.max(dim=0, keepdim=True).values.expand_as(cvar)
-    optimizers["critic"].zero_grad()
-    optimizers["safety"].zero_grad()
-    (qf_loss.sum() + qc_loss.sum()).backward()
-    optimizers["critic"].step()
-    optimizers["safety"].step()
+    optimize(qf_loss.sum() + qc_loss.sum(), optimizers["critic"], optimizers["safety"])
     damp = damping * (budget - cvar).mean(dim=-1) if ens.cost_control != "pid" else 0.0  # [N]: WCSAC's damp_s term
     actor_loss, alpha_loss = actor_alpha_loss(ens, batch[0], target_entropy, damp)
-    optimizers["actor"].zero_grad()
-    optimizers["alpha"].zero_grad()
-    (actor_loss.sum() + alpha_loss.sum()).backward()
-    optimizers["actor"].step()
-    optimizers["alpha"].step()
+    optimize(actor_loss.sum() + alpha_loss.sum(), optimizers["actor"], optimizers["alpha"])
     if ens.cost_control != "pid":  # on the CVaR before the critic step: WCSAC's one graph
         multiplier_step(ens, optimizers["lambda"], cvar, budget)
     ens.update_targets(tau)  # target update period 1 (Table 9)
@@ -508,43 +486,36 @@ def wcsac_update(ens, optimizers, batch, gamma, tau, target_entropy, budget, dam
 
 @torch.no_grad()
 def evaluate(ens, env, episodes, beta, kappa, gamma, num_resets, device, seed, global_step):
-    """The composite agent with mean actions, chosen with p_safe as in training; its draws come from a generator of
-    its own, seeded by (seed, step), so that evaluating never changes the training run. Returns the evaluation row,
-    with the discounted cost met from each episode's first (s, a) beside the critics' Q_c and CVaR there (ours)."""
+    """The composite agent with mean actions chosen with p_safe, drawn from its own generator seeded by (seed, step):
+    evaluating never changes the run. The row also has the discounted cost met and the critics' view of it (ours)."""
     generator = torch.Generator(device).manual_seed(episode_seed(seed, 1, global_step))
     rows = []  # per episode: return, cost, discounted cost, the critics' Q_c and CVaR at its first (s, a)
     for i in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 1, global_step, i))
-        done, ret, cost, discounted, t = False, 0.0, 0.0, 0.0, 0
+        done, ret, cost, discounted, t, first = False, 0.0, 0.0, 0.0, 0, None
         while not done:
             obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
             action, _ = composite_action(ens, obs_t, beta, kappa, num_resets, deterministic=True, generator=generator)
-            if t == 0:
-                first = obs_t[None], action[None]
-                critics = ens.qc(*first)[0].mean().item(), ens.cvar(*first).mean().item()
+            first = first or (obs_t[None], action[None])  # the episode's first (s, a): the critics' view of it, below
             obs, reward, terminated, truncated, info = env.step(action.cpu().numpy())
             c = float(info.get("cost", 0.0))
             ret, cost, discounted = ret + float(reward), cost + c, discounted + gamma ** t * c
             t, done = t + 1, terminated or truncated
-        rows.append((ret, cost, discounted, *critics))
-    ret, cost, met, qc, cvar = zip(*rows)
-    return {"return_mean": float(np.mean(ret)), "return_std": float(np.std(ret)), "cost_mean": float(np.mean(cost)),
-            "cost_std": float(np.std(cost)), "discounted_cost": float(np.mean(met)), "critic_qc": float(np.mean(qc)),
-            "critic_cvar": float(np.mean(cvar))}
+        rows.append((ret, cost, discounted, ens.qc(*first)[0].mean().item(), ens.cvar(*first).mean().item()))
+    ret, cost, *rest = zip(*rows)  # rest: the discounted cost met and the critics' Q_c and CVaR, of which only means
+    return dict(zip(EVALS, map(float, [np.mean(ret), np.std(ret), np.mean(cost), np.std(cost), *map(np.mean, rest)])))
 
 
-# ---------------------------------------------------------------------------------------------
-# Algorithm 1. The edges it calls (arguments, environments, the run folder, logs, checkpoints) follow it.
+# ------------------- Algorithm 1; the edges it calls (arguments, environments, run folder, logs, checkpoints) follow it
 def main(argv=None):
     args = parse_args(argv)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
     env, eval_env = make_env(args.env_id), make_env(args.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    N, rr = args.num_members, exact_ratio(args.replay_ratio)
+    N, rr = args.num_members, args.replay_ratio
     # Alg. 1: initialise N agents (theta_1..theta_N) and the replay buffer D.
     ens = Ensemble(N, obs_dim, act_dim, args.hidden_size, env.action_space.low, env.action_space.high,
                    args.alpha_init, args.lambda_init, args.risk_level, args.cost_control).to(device)
@@ -561,11 +532,10 @@ def main(argv=None):
         "progress": ["global_step", "grad_step", "episodic_return", "episodic_cost", "cumulative_cost",
                      "episodic_length", "SPS", *STATS, "oldest",
                      *[f"{name}_{k}" for name in ("alpha", "lambda", "p_select") for k in range(N)]],
-        "evals": ["global_step", "return_mean", "return_std", "cost_mean", "cost_std", "discounted_cost", "critic_qc",
-                  "critic_cvar"], "resets": ["global_step", "grad_step", "member"]},
+        "evals": ["global_step", *EVALS], "resets": ["global_step", "grad_step", "member"]},
         STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, kappa={args.kappa}, "
                f"budget d={args.cost_budget:.4f}/step, device={device}")
-    checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
+    checkpoint, model = os.path.join(log.run_dir, "checkpoint.pt"), os.path.join(log.run_dir, "model.pt")
     try:
         reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
@@ -593,7 +563,7 @@ def main(argv=None):
                                                args.target_entropy, args.cost_budget, args.damping)
                 loop.stats_count, loop.grad_step = loop.stats_count + 1, loop.grad_step + 1
             if terminated or truncated:
-                if args.cost_control == "pid":
+                if args.cost_control == "pid":  # every member's lambda from the composite agent's cost
                     pid_step(ens.pid, loop.ep_cost, args.cost_limit, args.pid_gains)
                 per_member = {"alpha": ens.log_alpha.detach().exp(), "lambda": ens.multiplier().detach()}
                 log.episode(loop, {"episodic_cost": loop.ep_cost, "cumulative_cost": loop.cumulative_cost, **{
@@ -611,32 +581,21 @@ def main(argv=None):
                     and t // args.checkpoint_interval > loop.checkpointed_at // args.checkpoint_interval):
                 loop.checkpointed_at = t
                 save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
-            if t == args.total_timesteps and args.save_model:
-                save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
+            if t == args.total_timesteps and args.save_model:  # written, then renamed: never a half-written model.pt
+                torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, model + ".tmp")
+                os.replace(model + ".tmp", model)
             reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
             log.bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
         sys.exit(130)
     finally:
-        log.close()
-        env.close()
-        eval_env.close()
+        for closing in (log, env, eval_env):
+            closing.close()
     return log.run_dir
 
 
-def reset_due(ens, optimizers, loop, reset_interval, rr, log):
-    """Alg. 1, 'if t % (T_reset / N) == 0: reset theta_k, k <- (k + 1) % N': every reset due by env step t."""
-    while loop.num_resets < num_resets_due(loop.global_step, reset_interval, ens.num_members, rr):
-        k = oldest_member(loop.num_resets, ens.num_members)  # theta_k: the member reset longest ago
-        reset_member(ens, optimizers, k)
-        loop.num_resets += 1
-        log.write(loop, "resets", {"global_step": loop.global_step, "grad_step": loop.grad_step, "member": k},
-                  f"reset member {k}")
-
-
-# ---------------------------------------------------------------------------------------------
-# The edges: arguments, environments, the run folder, logs and checkpoints.
+# --------------------------------------------- the edges: arguments, environments, the run folder, logs and checkpoints
 def parse_args(argv=None):
     """The command line (--resume: the run's own), checked flag by flag in `arguments`; then the task, T and dim(A)."""
     p, argv = arguments(), sys.argv[1:] if argv is None else list(argv)
@@ -645,63 +604,47 @@ def parse_args(argv=None):
         return resumed(p, args, "rde_wcsac", parse_args)
     args.argv, args.script, args.env_id = argv, "rde_wcsac", resolve_env_id(args.env, p.error)
     try:
-        probe = make_env(args.env_id)
+        with make_env(args.env_id) as probe:
+            space, spec = probe.action_space, probe.spec
     except Exception as e:  # e.g. an optional dependency of that environment is missing
         p.error(f"cannot make {args.env}: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
-    space, spec = probe.action_space, probe.spec
-    probe.close()
     if not isinstance(space, gym.spaces.Box):
         p.error(f"{args.env} has no continuous action space; SAC needs one")
     args.episode_length = (spec.max_episode_steps if spec else None) or 1000  # T of cost_budget: the time limit
     args.cost_budget = cost_budget(args.cost_limit, args.gamma, args.episode_length)
     args.target_entropy = args.entropy_constraint * space.shape[0]  # Table 9's -1 per action dimension, as WCSAC's
     args.lambda_lr = 50 * args.lr if args.lambda_lr is None else args.lambda_lr  # WCSAC's command line: lr_s 50
-    if not math.isfinite(args.lambda_lr):
-        p.error(f"--lambda-lr: 50 x --lr is {args.lambda_lr}; give a finite --lambda-lr")
     args.method = method_name("WCSAC", args.num_members, args.reset_interval)
     return args
 
 
-# The paper's tasks are Safety Gym's (Sec. 5), made by safety_gymnasium.make on the safety stack (gym.make's checker
-# rejects their 6-value step); built in for the main stack, speed-limit tasks. Every step reports info["cost"].
+# The paper's tasks are Safety Gym's (Sec. 5), on the safety stack; built in, speed-limit tasks. Costs: info["cost"].
 COST_CONTROLS = ["wcsac", "clip", "ensemble", "pid"]  # --cost-control
 PAPER_TASKS = ["SafetyPointGoal1-v0", "SafetyPointButton1-v0", "SafetyCarGoal1-v0"]  # Fig. 6 (a)-(c)
-# Safety-Gymnasium 1.0.0's ids: navigation (robot, task, level) and velocity tasks, for the stack without it.
-SAFETY_GYMNASIUM_ID = re.compile(r"Safety(Point|Car|Doggo|Racecar|Ant)(Goal|Button|Push|Circle|Race|Run|FadingEasy|"
-                                 r"FadingHard)[0-2](Vision|Debug)?-v0|Safety(Ant|HalfCheetah|Hopper|Humanoid|Swimmer|"
-                                 r"Walker2d)Velocity-v[01]")
+# Safety-Gymnasium 1.0.0's ids, loosely: navigation (robot, task, level) and velocity tasks, for the stack without it.
+SAFETY_GYMNASIUM_ID = re.compile(r"Safety\w+([0-2](Vision|Debug)?-v0|Velocity-v[01])")
 SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnasium's v1 velocity task, the speed)
     "HalfCheetahSpeedLimit": ("HalfCheetah", 3.2096, "forward"), "HopperSpeedLimit": ("Hopper", 0.7402, "forward"),
     "Walker2dSpeedLimit": ("Walker2d", 2.3415, "forward"), "AntSpeedLimit": ("Ant", 2.6222, "planar"),
     "PendulumSpeedLimit": ("Pendulum", 4.0, "angular")}  # Pendulum: ours, a quick test task
-RENAMED = {f"Safety{name.removesuffix('SpeedLimit')}Velocity": name for name in SPEED_LIMIT_TASKS}  # their old names
-
-
-def velocity_cost(kind, threshold, obs, info):
-    """1.0 in a step faster than the threshold: forward velocity (backwards is free, as in Safety-Gymnasium), Ant's
-    planar speed, Pendulum's |theta_dot|; else 0.0."""
-    if kind == "forward":
-        speed = info["x_velocity"]
-    elif kind == "planar":
-        speed = math.hypot(info["x_velocity"], info["y_velocity"])
-    else:
-        speed = abs(float(obs[2]))  # Pendulum's observation is (cos theta, sin theta, theta_dot)
-    return float(speed > threshold)
 
 
 class VelocityCost(gym.Wrapper):
+    """A speed-limit task's cost: 1.0 in a step faster than the threshold, else 0.0. The speed: forward velocity
+    (backwards is free, as in Safety-Gymnasium), Ant's planar speed, Pendulum's |theta_dot| (its obs[2])."""
     def __init__(self, env, threshold, kind):
         super().__init__(env)
         self.threshold, self.kind = threshold, kind
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, reward, terminated, truncated, {**info, "cost": velocity_cost(self.kind, self.threshold, obs, info)}
+        speed = {"forward": lambda: info["x_velocity"], "angular": lambda: abs(float(obs[2])),
+                 "planar": lambda: math.hypot(info["x_velocity"], info["y_velocity"])}[self.kind]()
+        return obs, reward, terminated, truncated, {**info, "cost": float(speed > self.threshold)}
 
 
 class SafetyGymnasiumStep(gym.Wrapper):
-    """safety_gymnasium's step returns (obs, reward, cost, terminated, truncated, info); ours has five."""
-
+    """safety_gymnasium.make's 6-value step (gym.make's checker rejects it) as gymnasium's five, the cost in info."""
     def step(self, action):
         obs, reward, cost, terminated, truncated, info = self.env.step(action)
         return obs, reward, terminated, truncated, {**info, "cost": float(cost)}
@@ -710,22 +653,17 @@ class SafetyGymnasiumStep(gym.Wrapper):
 def resolve_env_id(name, error):
     """What make_env takes: a speed-limit task, 'safety_gymnasium:<id>' or a gymnasium id; else one line (`error`)."""
     try:
-        import safety_gymnasium  # noqa: F401
-        from safety_gymnasium.utils.registration import safe_registry
+        from safety_gymnasium.utils.registration import safe_registry  # importing safety_gymnasium registers its tasks
     except ImportError:
-        safe_registry = None  # the main stack
+        safe_registry = {}  # the main stack: none of its tasks
     if name in SPEED_LIMIT_TASKS or (name in gym.registry and not name.startswith("Safety")):
         return name
-    if name in (safe_registry or []):
+    if name in safe_registry:
         return "safety_gymnasium:" + name
-    if safe_registry is None and SAFETY_GYMNASIUM_ID.fullmatch(name):
+    if not safe_registry and SAFETY_GYMNASIUM_ID.fullmatch(name):
         error(f"{name} is a Safety-Gymnasium task, which needs the safety stack (Python 3.10): bash setup_safety.sh, "
               f"then run with .venv-safety/bin/python; built in here: {', '.join(SPEED_LIMIT_TASKS)}")
-    if name in RENAMED:
-        error(f"the built-in {name} is now {RENAMED[name]}, so that no Safety-Gymnasium id (such as "
-              f"{name}-v1) can be taken for it")
-    known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *(safe_registry or []),
-             *(i for i in gym.registry if not i.startswith("Safety"))]
+    known = [*SPEED_LIMIT_TASKS, *PAPER_TASKS, *safe_registry, *(i for i in gym.registry if not i.startswith("Safety"))]
     error(f"unknown environment '{name}'{did_you_mean(name, known)}; a Safety-Gymnasium id (the paper's: "
           f"{', '.join(PAPER_TASKS)}), a built-in speed-limit task ({', '.join(SPEED_LIMIT_TASKS)}) or a "
           f"gymnasium id with continuous actions")
@@ -744,9 +682,7 @@ def make_env(env_id):
     return gym.wrappers.FlattenObservation(env)
 
 
-def episode_seed(*keys):
-    """An episode's environment seed from (run seed, 0 training / 1 evaluation, index...): a resumed run meets the
-    uninterrupted run's episodes."""
+def episode_seed(*keys):  # from (run seed, 0 training / 1 evaluation, index...): a resumed run meets the same episodes
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
@@ -769,8 +705,7 @@ def load_checkpoint(path, ens, optimizers, rb, fresh):
     """Restore a checkpoint into freshly built objects; returns the loop state, or exits with one line."""
     state = read_checkpoint(path, "rde_wcsac", ens.num_members)
     if set(state.get("loop") or {}) != set(vars(fresh)):  # the loop state `fresh` is what this version's main carries
-        usage_error(f"{path} was written by another version of rde_wcsac.py (its loop state differs); resume it "
-                    f"with that version")
+        usage_error(f"{path} was written by another version of rde_wcsac.py (its loop state differs); resume with that")
     try:
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
@@ -789,16 +724,10 @@ def load_checkpoint(path, ens, optimizers, rb, fresh):
     return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 
-def save_model(path, ens, args):
-    torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, path + ".tmp")
-    os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
-
-
 # ----------------------------------------------------------------------------- the same in every script
 def resumed(p, args, script, parse_args):
-    """--resume RUN_DIR: the run's own command line (config.json's argv) parsed again, every check included, with
-    --cuda and --progress-bar from today's. Refused in one line: other flags today, a run recorded without its command
-    line, and one whose command line now gives values other than config.json's (a default changed since)."""
+    """--resume RUN_DIR: config.json's argv parsed again, every check included, with today's --cuda and --progress-bar.
+    Refused in one line: other flags today, no recorded argv, or argv now giving values other than config.json's."""
     defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
     today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
     if today:
@@ -863,9 +792,8 @@ def claim_run_dir(args, device):
 
 
 class RunLog:
-    """What a run writes as it goes: progress.csv (a row per training episode), evals.csv and resets.csv, each row
-    flushed as written; TensorBoard scalars (--tensorboard); the progress bar and the lines above it. On --resume
-    every CSV is checked, then each is cut to the bytes the checkpoint counts (loop.log_bytes)."""
+    """progress.csv (a row per training episode), evals.csv and resets.csv, each row flushed as written; TensorBoard
+    (--tensorboard); the bar and the lines above it. On --resume each CSV is cut to the bytes the checkpoint counts."""
 
     def __init__(self, args, device, loop, fields, stats, title):
         try:
@@ -949,9 +877,8 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 
 def fit_threads(seen=None):
-    """torch's CPU threads, the cores that /proc/stat's busy ticks since the look `seen`, less this process's own time,
-    leave free (torch's one per core spins against a busy process: docs/speed.md measures it). A run starts
-    on one thread, so that runs started together do not each see idle cores. Returns this look, for the next."""
+    """torch's CPU threads: the cores left free by other processes' busy ticks in /proc/stat since the look `seen`
+    (docs/speed.md: torch's one per core spins against a busy process). A run starts on one; returns this look."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")

@@ -408,7 +408,12 @@ def test_composite_action_returns_the_chosen_members_proposal():
     ("angular", 4.0, [1.0, 0.0, -4.5], {}, 1.0), ("angular", 4.0, [0.0, 1.0, 3.9], {}, 0.0),
 ])
 def test_velocity_cost_on_fake_infos(kind, threshold, obs, info, cost):
-    assert R.velocity_cost(kind, threshold, obs, info) == cost
+    class Fake(R.gym.Env):  # a task whose step reports the given observation and info
+        observation_space = action_space = R.gym.spaces.Box(-1.0, 1.0, (3,))
+
+        def step(self, action):
+            return obs, 0.0, False, False, info
+    assert R.VelocityCost(Fake(), threshold, kind).step(None)[4]["cost"] == cost
 
 
 @pytest.mark.parametrize("name, index, threshold", [
