@@ -3,7 +3,9 @@
 Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents", NeurIPS
 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC with a Gaussian safety critic whose CVaR, Eq. 1, a Lagrange
 multiplier keeps under a cost limit) share a buffer, are reset in turn (Sec. 3.1) and act as one by p_safe = kappa
-p_select + (1 - kappa) p_select^c (Eq. 2 on the oldest member's Q, Eq. 3 on its CVaR). After bash setup_safety.sh:
+p_select + (1 - kappa) p_select^c (Eq. 2 on the oldest member's Q, Eq. 3 on its CVaR). The RDE section lifts out
+whole (docs/porting.md): selection_probs, safe_selection_probs, draw_member, num_updates_due, num_resets_due,
+members_due, oldest_member. After bash setup_safety.sh:
 
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
@@ -99,11 +101,9 @@ def arguments():
     g("--lambda-init", type=positive, default=math.log(2), help="initial Lagrange multiplier (WCSAC's softplus(0))")
     g("--lambda-lr", type=positive, help="the multiplier's Adam learning rate; None: 50 x --lr (WCSAC's lr_s 50)")
     g("--damping", type=number(), default=10.0, help="WCSAC's damp_s: penalty (lambda - damp_s mean(d - CVaR)) CVaR")
-    g("--cost-control", choices=COST_CONTROLS, default="wcsac", help="wcsac: WCSAC's code; clip: its penalty max(0, "
-      "lambda - damp), no reward for cost (ours); ensemble: clip on the members' largest CVaR (ours: RDE's members as "
-      "a pessimistic estimate); pid: lambda by a PID on the episodes' real cost (Stooke et al., ICML 2020, Alg. 2)")
-    g("--pid-gains", type=number(float, 0), nargs=3, default=[0.1, 0.01, 0.0], metavar=("KP", "KI", "KD"),
-      help="--cost-control pid's gains, on the episode's cost minus --cost-limit (ours, untuned)")
+    g("--cost-control", choices=COST_CONTROLS, default="wcsac", help="wcsac: WCSAC's code; clip: max(0, lambda - "
+      "damp) (ours); ensemble: clip on the members' largest CVaR (ours); pid: Stooke et al. 2020, Alg. 2 (see docs)")
+    g("--pid-gains", type=number(float, 0), nargs=3, default=[0.1, 0.01, 0.0], metavar="K", help="pid's K_p K_i K_d")
     g = p.add_argument_group("RDE (defaults: Table 9)").add_argument
     g("--num-members", type=number(int, 1), default=2, help="ensemble size N (1 = WCSAC or SR+WCSAC)")
     g("--replay-ratio", type=positive, default=1.0, help="gradient steps per environment step, e.g. 4, 0.5 or 1/3")

@@ -300,9 +300,7 @@ def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- the shape of the files (STYLE.md)
-# STYLE.md's targets are 750 / 900 / 900. rde_dqn.py and rde_wcsac.py are held at 945 until the team decides what
-# their remaining lines should give up (issue 30's note: every feature kept, they come to about 940 each).
-LINE_TARGETS = {"rde_sac": 750, "rde_dqn": 945, "rde_wcsac": 945}
+LINE_TARGETS = {"rde_sac": 750, "rde_dqn": 900, "rde_wcsac": 900}  # STYLE.md's
 END_BANNER = "# ----------------------------------------------------------------------------- the same in every script\n"
 
 

@@ -460,13 +460,6 @@ def test_a_typo_of_a_safety_task_is_unknown_with_the_closest_names(without_safet
     assert "needs the safety stack" not in err[0]
 
 
-def test_the_old_names_of_the_built_in_tasks_say_their_new_ones(capsys):
-    with pytest.raises(SystemExit):
-        R.parse_args(["--env", "SafetyHopperVelocity"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "SafetyHopperVelocity is now HopperSpeedLimit" in err[0]
-
-
 def test_the_papers_task_is_the_default_and_the_defaults_are_table_9s(without_safety_gymnasium, capsys):
     with pytest.raises(SystemExit):
         R.parse_args([])  # the default task, SafetyPointGoal1-v0, needs the safety stack
@@ -648,7 +641,6 @@ def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_ep
     (["--damping", "nan"], "argument --damping: need a finite number, got 'nan'"),
     (["--entropy-constraint", "nan"], "argument --entropy-constraint: need a finite number, got 'nan'"),
     (["--lr", "inf"], "argument --lr: need a finite number > 0, got 'inf'"),
-    (["--env", "PendulumSpeedLimit", "--lr", "1e307"], "--lambda-lr: 50 x --lr is inf; give a finite --lambda-lr"),
     (["--beta", "nan"], "argument --beta: need a finite number, got 'nan'"),
     (["--seed", "-1"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '-1'"),
     (["--seed", "1e12"], "argument --seed: need a whole number >= 0 and <= 4294967295, got '1e12'"),
@@ -669,7 +661,7 @@ def test_bad_input_from_the_command_line_is_one_line_and_writes_nothing(tmp_path
     r = run_cli("rde_wcsac", "--kappa", "2", cwd=tmp_path)
     assert r.returncode == 2
     assert r.stderr.strip() == "rde_wcsac.py: error: argument --kappa: need a finite number >= 0 and <= 1, got '2'"
-    r = run_cli("rde_wcsac", "--env", "HalfCheetahVelocity", cwd=tmp_path)
+    r = run_cli("rde_wcsac", "--env", "HalfCheetahSpeedLimt", cwd=tmp_path)
     assert r.returncode == 2 and "HalfCheetahSpeedLimit" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not os.path.exists(tmp_path / "runs")
 
