@@ -18,6 +18,7 @@ import json
 import math
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -102,13 +103,18 @@ def parse_args(argv=None):
     g.add_argument("--run", action="store_true", help="run the commands here, skipping complete runs")
     g.add_argument("--workers", type=int, default=1, help="runs at a time with --run")
     g.add_argument("--slurm", metavar="FILE", default=None, help="write a Slurm array job script, one task per run")
-    g.add_argument("--state", metavar="RUN_DIR", default=None, help="print complete, interrupted or absent (used by "
-                                                                     "the Slurm script)")
+    g.add_argument("--state", metavar="RUN_DIR", default=None, help="print complete, resumable, interrupted, running "
+                                                                     "or absent")
+    g.add_argument("--prepare", nargs=2, metavar=("RUN_DIR", "COMMAND"), default=None,
+                   help="do what --run does first with one run (say it on stderr), print skip, resume, run or running "
+                        "(used by the Slurm script)")
     g.add_argument("--move-aside", metavar="RUN_DIR", default=None, help="move an interrupted run folder aside, "
-                                                                          "print where (used by the Slurm script)")
+                                                                          "print where (used by older Slurm scripts)")
     g = p.add_argument_group("Slurm resources (with --slurm)")
     g.add_argument("--partition", default=None, help="partition (default: the cluster's)")
     g.add_argument("--time", default="24:00:00", help="time limit of one run")
+    g.add_argument("--signal-before", type=int, default=600, help="seconds before the time limit at which a task's "
+                   "run is told to stop (SIGTERM), for the task to requeue and resume it; more than an episode takes")
     g.add_argument("--cpus", type=int, default=2, help="CPUs of one run")
     g.add_argument("--gpus", type=int, default=0, help="GPUs of one run")
     g.add_argument("--mem", default="16G", help="memory of one run")
@@ -116,7 +122,7 @@ def parse_args(argv=None):
     g.add_argument("--job-name", default=None, help="default: rde-<suite>")
     args = p.parse_args(argv)
     args.extra, args.command_line = extra, ["python", "sweep.py", *argv, *(["--", *extra] if extra else [])]
-    if args.state or args.move_aside:
+    if args.state or args.move_aside or args.prepare:
         return args
     if args.suite is None:
         p.error("--suite is required (dmc, atari, minigrid or safe)")
@@ -131,6 +137,8 @@ def parse_args(argv=None):
         p.error("--replay-ratios must be > 0")
     if args.workers < 1 or args.rde_members < 2 or (args.reset_interval is not None and args.reset_interval < 1):
         p.error("need --workers >= 1, --rde-members >= 2 and --reset-interval >= 1")
+    if not 1 <= args.signal_before <= 65535:  # Slurm's range
+        p.error(f"--signal-before must be 1 to 65535 seconds, got {args.signal_before}")
     for flag, ours in [("--num-members", "--methods and --rde-members"), ("--reset-interval", "--reset-interval")]:
         if any(a == flag or a.startswith(flag + "=") for a in extra):
             p.error(f"{flag} after '--' would change the methods themselves; use sweep.py's {ours}")
@@ -235,8 +243,9 @@ def changed_settings(folder, argv):
         with open(os.path.join(folder, "config.json")) as f:
             config = json.load(f)
         wanted = vars(importlib.import_module(os.path.basename(script)[:-3]).arguments().parse_args(argv[2:]))
-    except (OSError, ValueError, SystemExit):
-        return []  # a run killed before its config.json; a command the script refuses (the run will say why)
+    except (OSError, ValueError, SystemExit, ImportError):
+        return []  # a run killed before its config.json; a command the script refuses or this python cannot import
+        # (the run will say why)
 
     def same(a, b):
         if isinstance(a, (int, float)) and isinstance(b, (int, float)):
@@ -261,6 +270,27 @@ def move_aside(folder):
     return f"{folder}.interrupted-{k}"
 
 
+def prepare(folder, argv):
+    """What --run and each Slurm task do first with the run in `folder` of command `argv`: returns what to do and the
+    line that says so (or None). 'skip' a complete run of the command's settings, 'resume' an interrupted one with a
+    checkpoint, 'running' one that another process holds; 'run' the rest, after moving aside a folder of other
+    settings (complete or not) or an interrupted one without a checkpoint."""
+    state = run_state(folder)
+    if state == "running":
+        return "running", f"still running in another process (an earlier sweep's?), left alone: {folder}"
+    changed = changed_settings(folder, argv) if state in ("complete", "resumable") else []
+    if changed:
+        return "run", (f"run of other settings ({', '.join(f'{k} {a} -> {b}' for k, a, b in changed)}), moved aside "
+                       f"to {move_aside(folder)}; rerunning: {folder}")
+    if state == "complete":
+        return "skip", f"skip (complete): {folder}"
+    if state == "resumable":
+        return "resume", f"interrupted, resuming from its checkpoint: {folder}"
+    if state == "interrupted":
+        return "run", f"interrupted, moved aside to {move_aside(folder)}; rerunning: {folder}"
+    return "run", None
+
+
 # ---------------------------------------------------------------------------------------------
 # Running: locally with K workers, or as a Slurm array.
 # ---------------------------------------------------------------------------------------------
@@ -274,29 +304,19 @@ def tail(path, lines=15):
 
 def run_local(runs, workers):
     """Skip complete runs, resume those with a checkpoint, move other interrupted ones aside and rerun them,
-    start the rest, K at a time. Each run's stdout and stderr go to <run folder>/sweep.log (appended on a
-    resume). Returns the number of failed runs."""
+    start the rest, K at a time (prepare). Each run's stdout and stderr go to <run folder>/sweep.log (appended on a
+    resume). SIGTERM or SIGINT goes on to the runs, which stop at a checkpoint (a second one kills them); no run
+    starts after it, and once they have exited sweep.py exits 128 + the signal's number. Returns the number of
+    failed runs."""
     todo, running = [], []
     for folder, argv in runs:
-        state = run_state(folder)
-        if state == "running":
-            print(f"still running in another process (an earlier sweep's?), left alone: {folder}", flush=True)
+        action, line = prepare(folder, argv)
+        if line:
+            print(line, flush=True)
+        if action == "running":
             running.append(folder)
-            continue
-        changed = changed_settings(folder, argv) if state in ("complete", "resumable") else []
-        if changed:
-            print(f"run of other settings ({', '.join(f'{k} {a} -> {b}' for k, a, b in changed)}), moved aside to "
-                  f"{move_aside(folder)}; rerunning: {folder}", flush=True)
-            state = "absent"
-        if state == "complete":
-            print(f"skip (complete): {folder}", flush=True)
-            continue
-        if state == "resumable":
-            print(f"interrupted, resuming from its checkpoint: {folder}", flush=True)
-            argv = resume_argv(folder, argv)
-        if state == "interrupted":
-            print(f"interrupted, moved aside to {move_aside(folder)}; rerunning: {folder}", flush=True)
-        todo.append((folder, argv))
+        elif action != "skip":
+            todo.append((folder, resume_argv(folder, argv) if action == "resume" else argv))
     print(f"{len(runs)} runs: {len(runs) - len(todo) - len(running)} complete, {len(running)} running elsewhere, "
           f"{len(todo)} to run, {workers} at a time", flush=True)
     env = dict(os.environ)
@@ -304,28 +324,63 @@ def run_local(runs, workers):
     # glibc keeps freed blocks under 32 MiB instead of faulting them back in at every update (docs/speed.md)
     env.setdefault("MALLOC_MMAP_THRESHOLD_", "33554432")
     env.setdefault("MALLOC_TRIM_THRESHOLD_", "268435456")
-    lock, done, failed = threading.Lock(), [0], []
+    # re-entrant: the handler runs in the main thread, which holds the lock only in the handler, and a second
+    # signal may come while the first is handled
+    lock, done, failed, children, signals = threading.RLock(), [0], [], {}, []
+
+    def stop(signum, frame):
+        with lock:
+            signals.append(signum)
+            for child in children.values():
+                if len(signals) == 1:
+                    child.send_signal(signum)
+                else:
+                    child.kill()
+            print(f"sweep.py: {signal.Signals(signum).name}: " + (
+                "passed on to the runs; waiting for them to stop at a checkpoint (a second signal kills them)"
+                if len(signals) == 1 else "runs killed"), flush=True)
 
     def one(item):
         folder, argv = item
-        os.makedirs(folder, exist_ok=True)
         log = os.path.join(folder, "sweep.log")
         start = time.time()
-        with open(log, "a" if "--resume" in argv else "w") as f:
-            rc = subprocess.run(argv, stdout=f, stderr=subprocess.STDOUT, env=env, cwd=os.getcwd()).returncode
+        with lock:  # a run starts before a signal is handled or not at all
+            if signals:
+                return
+            os.makedirs(folder, exist_ok=True)
+            with open(log, "a" if "--resume" in argv else "w") as f:
+                # its own session: a Ctrl-C reaches each run once, through sweep.py
+                child = children[folder] = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                                            cwd=os.getcwd(), start_new_session=True)
+        rc = child.wait()
         with lock:
             done[0] += 1
             head = f"[{done[0]}/{len(todo)}] {folder} ({time.time() - start:.0f} s)"
             if rc == 0 and run_state(folder) == "complete":
                 print(f"{head}: done", flush=True)
+            elif signals:
+                print(f"{head}: stopped by {signal.Signals(signals[0]).name}, exit status {rc}, "
+                      f"{run_state(folder)}", flush=True)
             else:
                 failed.append(folder)
                 why = f"exit status {rc}" if rc else "exit status 0 but no final evaluation in evals.csv"
                 print(f"{head}: FAILED, {why}\n  command: {shlex.join(argv)}\n  last lines of {log}:\n"
                       + "".join(f"    {line}\n" for line in tail(log).splitlines()), flush=True)
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(one, todo))
+    handlers = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(one, todo))
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    if signals:
+        states = [run_state(folder) for folder, _ in todo]
+        print(f"sweep.py: stopped by {signal.Signals(signals[0]).name}: {len(children)} of {len(todo)} runs "
+              f"started, {states.count('complete')} complete, {states.count('resumable')} resumable, "
+              f"{states.count('interrupted')} interrupted; sweep.py --run again goes on from there", file=sys.stderr,
+              flush=True)
+        sys.exit(128 + signals[0])  # as a shell reports a process stopped by that signal
     if failed:
         print(f"{len(failed)} of {len(todo)} runs FAILED: {', '.join(failed)}", file=sys.stderr, flush=True)
     if running:
@@ -335,10 +390,13 @@ def run_local(runs, workers):
 
 
 def slurm_script(args, runs, python):
-    """One array task per run: task i runs command i, unless its folder is complete; a folder with a
-    checkpoint is resumed (preempted tasks continue when requeued); another interrupted folder is moved
-    aside first. SWEEP_RUNNER (default: eval) runs the command, so `SWEEP_RUNNER=echo
-    SLURM_ARRAY_TASK_ID=3 bash FILE` shows what task 3 would run."""
+    """One array task per run: task i does with run i what --run does (prepare: skip it if complete with the
+    command's settings, resume it from its checkpoint, move aside an interrupted folder or one of other settings),
+    then runs it in the background, so that bash, waiting, can take a signal and pass it on as SIGTERM: USR1, which
+    Slurm sends --signal-before seconds before the time limit (#SBATCH --signal), or TERM (scancel, preemption).
+    After USR1 a task whose run wrote a new checkpoint is requeued and goes on from it. SWEEP_RUNNER (unset: the
+    command runs) is given the command instead, so that `SWEEP_RUNNER=echo SLURM_ARRAY_TASK_ID=3 bash FILE` shows
+    what task 3 would run."""
     name = args.job_name or f"rde-{args.suite}"
     logs = os.path.abspath(os.path.join(args.root, "slurm"))  # Slurm opens it before the script's cd
     os.makedirs(logs, exist_ok=True)  # and fails the task if the folder does not exist
@@ -348,7 +406,8 @@ def slurm_script(args, runs, python):
              f"#SBATCH --job-name={name}",
              f"#SBATCH --array=0-{len(runs) - 1}" + (f"%{args.max_parallel}" if args.max_parallel else ""),
              f"#SBATCH --time={args.time}", f"#SBATCH --cpus-per-task={args.cpus}", f"#SBATCH --mem={args.mem}",
-             f"#SBATCH --output={logs}/{name}_%A_%a.out"]
+             f"#SBATCH --output={logs}/{name}_%A_%a.out", f"#SBATCH --signal=B:USR1@{args.signal_before}",
+             "#SBATCH --requeue", "#SBATCH --open-mode=append"]  # a requeued task's log goes on in the same file
     if args.partition:
         lines.append(f"#SBATCH --partition={args.partition}")
     if args.gpus:
@@ -359,19 +418,35 @@ def slurm_script(args, runs, python):
     lines += [f"  {shlex.quote(folder)}" for folder, _ in runs] + [")", "COMMANDS=("]
     lines += [f"  {shlex.quote(shlex.join(argv))}" for _, argv in runs] + [")", "RESUME_COMMANDS=("]
     lines += [f"  {shlex.quote(shlex.join(resume_argv(folder, argv)))}" for folder, argv in runs] + [")"]
-    sweep = shlex.quote(os.path.relpath(os.path.join(HERE, "sweep.py")))
+    sweep = f"{python} {shlex.quote(os.path.relpath(os.path.join(HERE, 'sweep.py')))}"
     lines += [
         'i="${SLURM_ARRAY_TASK_ID:?submit with sbatch (or set SLURM_ARRAY_TASK_ID)}"',
         'run_dir="${RUN_DIRS[$i]}"',
-        f'state="$({python} {sweep} --state "$run_dir")"',
-        'if [ "$state" = complete ]; then echo "skip (complete): $run_dir"; exit 0; fi',
-        'if [ "$state" = resumable ]; then echo "task $i resumes: ${RESUME_COMMANDS[$i]}"; '
-        '${SWEEP_RUNNER:-eval} "${RESUME_COMMANDS[$i]}"; exit; fi',
-        f'if [ "$state" = interrupted ]; then echo "interrupted, moved aside to $({python} {sweep} --move-aside '
-        '"$run_dir"); rerunning: $run_dir"; fi',
-        'mkdir -p "$run_dir"',
-        'echo "task $i: ${COMMANDS[$i]}"',
-        '${SWEEP_RUNNER:-eval} "${COMMANDS[$i]}"']
+        "# what sweep.py --run does first: skip, resume, or move aside (it says which) and run",
+        f'todo="$({sweep} --prepare "$run_dir" "${{COMMANDS[$i]}}")"',
+        'if [ "$todo" = skip ]; then exit 0; fi',
+        'if [ "$todo" = running ]; then exit 1; fi',
+        'if [ "$todo" = resume ]; then command="${RESUME_COMMANDS[$i]}"; echo "task $i resumes: $command"',
+        'else mkdir -p "$run_dir"; command="${COMMANDS[$i]}"; echo "task $i: $command"; fi',
+        'if [ -n "${SWEEP_RUNNER:-}" ]; then $SWEEP_RUNNER "$command"; exit; fi',
+        "# The run in the background, so that bash, waiting, takes a signal and passes it on as SIGTERM, on which the",
+        "# run stops at a checkpoint: USR1, sent --signal-before seconds before the time limit, or TERM (scancel).",
+        'checkpoint() { stat -c %Y "$run_dir/checkpoint.pt" 2>/dev/null || true; }',
+        'before="$(checkpoint)" signal=""',
+        'eval "exec $command" &',
+        "child=$!",
+        """trap 'signal=USR1; echo "the time limit is near: SIGTERM passed on"; kill -TERM $child || true' USR1""",
+        """trap 'signal=TERM; echo "SIGTERM passed on"; kill -TERM $child || true' TERM""",
+        "rc=0; wait $child || rc=$?",
+        'if [ -n "$signal" ]; then rc=0; wait $child || rc=$?; fi  # while the run stops at a checkpoint',
+        "# After USR1, requeued to go on from a checkpoint written in this task (none: it would start over forever)",
+        f'if [ "$signal" = USR1 ] && [ "$({sweep} --state "$run_dir")" != complete ]; then',
+        '  if [ "$(checkpoint)" != "$before" ]; then echo "requeued: the run goes on from its new checkpoint"',
+        '    scontrol requeue "${SLURM_ARRAY_JOB_ID}_${i}"',
+        '  else echo "not requeued: the run wrote no checkpoint in this task (give it more --time or a shorter '
+        '--checkpoint-interval)"; fi',
+        "fi",
+        "exit $rc"]
     return "\n".join(lines) + "\n"
 
 
@@ -383,6 +458,13 @@ def main(argv=None):
     if args.move_aside:
         print(move_aside(args.move_aside))
         return 0
+    if args.prepare:
+        folder, command = args.prepare
+        action, line = prepare(folder, shlex.split(command))
+        if line:
+            print(line, file=sys.stderr, flush=True)
+        print(action)
+        return 0
     runs = matrix(args, python="python")
     if args.run:
         runs = matrix(args, python=sys.executable)
@@ -390,15 +472,16 @@ def main(argv=None):
             sys.exit(1)
         return 0
     if args.slurm:
-        with open(args.slurm, "w") as f:
-            f.write(slurm_script(args, runs, args.python or "python"))  # sweep.py's --state: any python
+        with open(args.slurm, "w") as f:  # sweep.py's --prepare imports the script: the runs' python
+            f.write(slurm_script(args, runs, interpreter(args, "python")))
         print(f"wrote {args.slurm}: {len(runs)} array tasks; submit with: sbatch {args.slurm}", file=sys.stderr)
         return 0
     states = [run_state(folder) for folder, _ in runs]
     for _, argv in runs:
         print(shlex.join(argv))
-    print(f"{len(runs)} runs: {states.count('complete')} complete, {states.count('interrupted')} interrupted, "
-          f"{states.count('absent')} not started", file=sys.stderr)
+    print(f"{len(runs)} runs: {states.count('complete')} complete, {states.count('resumable')} resumable, "
+          f"{states.count('interrupted')} interrupted, {states.count('running')} running, {states.count('absent')} "
+          f"not started", file=sys.stderr)
     return 0
 
 

@@ -3,6 +3,7 @@ reported, and the Slurm array script (valid bash; array index -> command)."""
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -24,10 +25,10 @@ def commands(*argv):
     return SW.matrix(args)
 
 
-def write_run(folder, total, eval_steps):
+def write_run(folder, total, eval_steps, **config):
     os.makedirs(folder, exist_ok=True)
     with open(os.path.join(folder, "config.json"), "w") as f:
-        json.dump({"total_timesteps": total, "num_members": 1, "reset_interval": 0}, f)
+        json.dump({"total_timesteps": total, "num_members": 1, "reset_interval": 0, **config}, f)
     with open(os.path.join(folder, "evals.csv"), "w") as f:
         f.write("global_step,return_mean,return_std\n" + "".join(f"{s},1.0,0.0\n" for s in eval_steps))
 
@@ -315,16 +316,16 @@ def test_slurm_task_skips_a_complete_folder_and_moves_an_interrupted_one_aside(t
     path, runs = slurm(tmp_path)
     write_run(runs[3][0], 300, [300])
     r = run_task(path, 3)
-    assert r.returncode == 0 and r.stdout.strip() == f"skip (complete): {runs[3][0]}"
+    assert r.returncode == 0 and r.stderr.strip() == f"skip (complete): {runs[3][0]}" and not r.stdout
     write_run(runs[4][0], 300, [100])
     r = run_task(path, 4)
-    assert f"interrupted, moved aside to {runs[4][0]}.interrupted-1" in r.stdout
+    assert f"interrupted, moved aside to {runs[4][0]}.interrupted-1" in r.stderr
     assert os.path.isdir(f"{runs[4][0]}.interrupted-1") and r.stdout.splitlines()[-1] == shlex.join(runs[4][1])
 
 
 def test_slurm_task_resumes_a_folder_with_a_checkpoint(tmp_path):
     path, runs = slurm(tmp_path)
-    write_run(runs[5][0], 300, [100])
+    write_run(runs[5][0], 300, [100], num_members=2)  # RDE+DQN's
     open(os.path.join(runs[5][0], "checkpoint.pt"), "wb").close()
     r = run_task(path, 5)
     assert r.returncode == 0 and not os.path.exists(f"{runs[5][0]}.interrupted-1")
@@ -342,13 +343,193 @@ def test_runs_get_one_thread_per_worker_and_glibcs_thresholds_unless_the_user_se
     (docs/speed.md), and OMP_NUM_THREADS as cores over workers, each only where the user's environment has none."""
     seen = []
 
-    def fake_run(argv, env=None, **kwargs):
+    class Child:
+        def wait(self):
+            return 1
+
+    def fake_popen(argv, env=None, **kwargs):
         seen.append(env)
-        return subprocess.CompletedProcess(argv, 1)
-    monkeypatch.setattr(SW.subprocess, "run", fake_run)
+        return Child()
+    monkeypatch.setattr(SW.subprocess, "Popen", fake_popen)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_", raising=False)
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1")
     assert SW.run_local([(str(tmp_path / "run"), ["python", "rde_sac.py"])], 1) == 1
     assert seen[0]["MALLOC_MMAP_THRESHOLD_"] == "33554432" and seen[0]["MALLOC_TRIM_THRESHOLD_"] == "1"
     assert seen[0]["OMP_NUM_THREADS"] == str(max(1, os.cpu_count() or 1))
+
+
+def test_slurm_task_reruns_a_complete_run_of_other_settings_as_run_does(tmp_path):
+    """As --run (changed_settings): a finished run whose config.json differs from the task's command is moved aside
+    and run again, never skipped as complete."""
+    path, runs = slurm(tmp_path, "--", "--total-timesteps", "5000")
+    write_run(runs[3][0], 300, [300])
+    r = run_task(path, 3)
+    assert r.returncode == 0 and "skip" not in r.stderr
+    assert (f"run of other settings (total_timesteps 300 -> 5000), moved aside to {runs[3][0]}.interrupted-1; "
+            f"rerunning: {runs[3][0]}") in r.stderr
+    assert r.stdout.splitlines()[-1] == shlex.join(runs[3][1]) and os.path.isdir(f"{runs[3][0]}.interrupted-1")
+    write_run(runs[3][0], 5000, [5000])
+    assert run_task(path, 3).stderr.strip() == f"skip (complete): {runs[3][0]}"  # the same settings: skipped
+
+
+def test_slurm_script_asks_for_a_signal_before_the_time_limit_and_may_requeue(tmp_path):
+    path, _ = slurm(tmp_path)
+    lines = path.read_text().splitlines()
+    for line in ["#SBATCH --signal=B:USR1@600", "#SBATCH --requeue", "#SBATCH --open-mode=append"]:
+        assert line in lines
+    path, _ = slurm(tmp_path, "--signal-before", "1800")
+    assert "#SBATCH --signal=B:USR1@1800" in path.read_text().splitlines()
+    r = subprocess.run([sys.executable, "sweep.py", "--suite", "dmc", "--slurm", str(tmp_path / "x"),
+                        "--signal-before", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--signal-before must be 1 to 65535" in r.stderr
+
+
+def test_the_printed_summary_counts_every_state(tmp_path, capsys):
+    root = tmp_path / "runs"
+    argv = ["--suite", "dmc", "--envs", "Pendulum-v1", "--methods", "X", "--replay-ratios", "1", "--seeds", "1", "2",
+            "3", "4", "--root", str(root)]
+    folders = [folder for folder, _ in commands(*argv)]
+    write_run(folders[0], 300, [300])
+    write_run(folders[1], 300, [100])
+    open(os.path.join(folders[1], "checkpoint.pt"), "wb").close()
+    write_run(folders[2], 300, [100])
+    SW.main(argv)
+    assert capsys.readouterr().err.strip() == ("4 runs: 1 complete, 1 resumable, 1 interrupted, 0 running, "
+                                               "1 not started")
+
+
+# ----------------------------------------------------------------------------- signals
+# A run that stops as the scripts will: on SIGTERM or SIGINT it records the signal, takes a while (the rest of its
+# episode, STUB_STOP seconds), writes its checkpoint (unless STUB_CHECKPOINT=0) and exits 3.
+SIGNAL_STUB = '''import os, signal, sys, time
+argv = sys.argv[1:]
+folder = argv[argv.index("--log-dir") + 1]
+os.makedirs(folder, exist_ok=True)
+def stop(signum, frame):
+    open(os.path.join(folder, "signal"), "a").write(signal.Signals(signum).name + "\\n")
+    time.sleep(float(os.environ.get("STUB_STOP", "1")))
+    if os.environ.get("STUB_CHECKPOINT") != "0":
+        open(os.path.join(folder, "checkpoint.pt"), "w").close()
+    sys.exit(3)
+signal.signal(signal.SIGTERM, stop)
+signal.signal(signal.SIGINT, stop)
+open(os.path.join(folder, "started"), "w").write(str(os.getpid()))
+time.sleep(120)
+'''
+STUB_SUITE = {"base": "SAC", "rrs": [1], "envs": ["e"]}
+
+
+@pytest.fixture
+def signal_stub(tmp_path):
+    """The stub's script; at the end of the test every process it started, and the stub runs, are gone."""
+    script = tmp_path / "signal_stub.py"
+    script.write_text(SIGNAL_STUB)
+    yield script
+    for pid_file in tmp_path.glob("**/started"):
+        if not gone(int(pid_file.read_text())):
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
+
+
+def started(folder, process, timeout=30):
+    """The run's pid, once it has set its signal handlers (the sweep or task `process` still going)."""
+    end = time.time() + timeout
+    while not os.path.exists(os.path.join(folder, "started")) and process.poll() is None and time.time() < end:
+        time.sleep(0.05)
+    assert process.poll() is None, process.communicate()
+    time.sleep(0.2)  # the pid written in full
+    return int(open(os.path.join(folder, "started")).read())
+
+
+def finish(process, timeout=30):
+    """(stdout, stderr) of `process`, killed if it has not exited within `timeout` seconds."""
+    try:
+        return process.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.communicate()
+
+
+def sweep_process(script, root, *argv, **env):
+    """sweep.py --run on the stub suite of `script`, as its own process, to be sent signals."""
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import sweep; "
+            "sweep.SUITES['stub'] = {'script': sys.argv[2], **%r}; sweep.main(sys.argv[3:])" % STUB_SUITE)
+    return subprocess.Popen([sys.executable, "-c", code, ROOT, str(script), "--suite", "stub", "--methods", "X",
+                             "--root", str(root), "--run", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, **env})
+
+
+def gone(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_to_the_sweep_goes_on_to_its_run_which_it_waits_for(signal_stub, tmp_path, signum):
+    """Killed alone, the sweep would leave its run training as an orphan, and a sweep started again would train a
+    second run beside it: the signal goes on to the run, the sweep waits for its checkpoint, starts no other run,
+    and exits 128 + the signal with one line."""
+    root = tmp_path / "r"
+    first, second = root / "stub/e/SAC_rr1/seed1", root / "stub/e/SAC_rr1/seed2"
+    sweep = sweep_process(signal_stub, root, "--seeds", "1", "2", "--workers", "1")
+    pid = started(first, sweep)
+    sweep.send_signal(signum)
+    out, err = finish(sweep)
+    name = signal.Signals(signum).name
+    assert sweep.returncode == 128 + signum, (out, err)
+    assert (first / "signal").read_text() == f"{name}\n"  # passed on, once
+    assert (first / "checkpoint.pt").exists() and gone(pid)  # waited for
+    assert not second.exists()  # not started after the signal
+    assert err.splitlines() == [f"sweep.py: stopped by {name}: 1 of 2 runs started, 0 complete, 1 resumable, "
+                                "0 interrupted; sweep.py --run again goes on from there"]
+    assert f"{first} (" in out and f"stopped by {name}, exit status 3, resumable" in out
+    assert SW.run_state(str(first)) == "resumable"
+
+
+def test_a_second_signal_kills_the_runs(signal_stub, tmp_path):
+    root = tmp_path / "r"
+    folder = root / "stub/e/SAC_rr1/seed1"
+    sweep = sweep_process(signal_stub, root, "--seeds", "1", STUB_STOP="100")
+    pid = started(folder, sweep)
+    sweep.send_signal(signal.SIGTERM)
+    while not (folder / "signal").exists() and sweep.poll() is None:
+        time.sleep(0.05)
+    sweep.send_signal(signal.SIGTERM)
+    out, err = finish(sweep, timeout=20)
+    assert gone(pid) and sweep.returncode == 128 + signal.SIGTERM
+    assert "sweep.py: SIGTERM: runs killed" in out and len(err.splitlines()) == 1
+    assert (folder / "signal").read_text() == "SIGTERM\n" and not (folder / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("signame, checkpoint, requeued", [("USR1", "1", True), ("TERM", "1", False),
+                                                            ("USR1", "0", False)])
+def test_slurm_task_passes_its_signal_on_waits_and_requeues_after_a_new_checkpoint(signal_stub, tmp_path, monkeypatch,
+                                                                                   signame, checkpoint, requeued):
+    """Slurm's USR1 (--signal-before seconds before the time limit) or a scancel's TERM reaches the batch shell alone:
+    it goes on to the run as SIGTERM, the task waits for the run to stop, and after USR1 it is requeued where the run
+    wrote a new checkpoint to go on from (else it would start over at every requeue)."""
+    monkeypatch.setitem(SW.SUITES, "stub", {"script": str(signal_stub), **STUB_SUITE})
+    path, root = tmp_path / "job.sbatch", tmp_path / "r"
+    SW.main(["--suite", "stub", "--methods", "X", "--seeds", "1", "--root", str(root), "--python", sys.executable,
+             "--slurm", str(path)])
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f"#!/bin/sh\necho \"$@\" >> {tmp_path}/scontrol\n")
+    (bin_dir / "scontrol").chmod(0o755)
+    task = subprocess.Popen(["bash", str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_ARRAY_TASK_ID": "0",
+                                 "SLURM_ARRAY_JOB_ID": "77", "STUB_CHECKPOINT": checkpoint})
+    folder = root / "stub/e/SAC_rr1/seed1"
+    pid = started(folder, task)
+    task.send_signal(getattr(signal, f"SIG{signame}"))
+    out, err = finish(task)
+    assert (folder / "signal").read_text() == "SIGTERM\n" and gone(pid)
+    assert task.returncode == 3, (out, err)  # the run's own exit status
+    assert os.path.exists(tmp_path / "scontrol") == requeued
+    if requeued:
+        assert (tmp_path / "scontrol").read_text() == "requeue 77_0\n" and "requeued" in out
+    elif signame == "USR1":
+        assert "not requeued: the run wrote no checkpoint in this task" in out
