@@ -33,11 +33,12 @@ class Parser(argparse.ArgumentParser):
 
 
 class ReportError(Exception):
-    """Bad input (no runs, an unreadable folder or file): main prints it as one line and exits 1."""
+    """Bad input (no runs, an unreadable folder or file): main prints it as one line and exits 2."""
 
 
-class CutLog(ReportError):
-    """A log whose last row was written in part (the run was stopped mid-write): that run is left out, named."""
+class LeftOut(ReportError):
+    """A run folder with a file that cannot be read (a row cut mid-write or garbled, config.json unreadable or not a
+    run's): that run is left out, named, and the others are reported."""
 
 
 def parse_args(argv=None):
@@ -115,39 +116,50 @@ def read_columns(path, required=(), optional=False):
         with open(path, newline="") as f:
             text = f.read()
         if text and not text.endswith("\n"):  # the scripts end every row they write with one
-            raise CutLog(f"cannot read {path}: its last row is cut (written in part when the run stopped)")
+            raise ValueError("its last row is cut (written in part when the run stopped)")
         rows = list(csv.reader(text.splitlines()))
         header, body = (rows[0], rows[1:]) if rows else ([], [])
         missing = [c for c in required if c not in header]
         if missing:
             raise ValueError(f"no column {', '.join(missing)}")
-        return {name: np.array([float(r[i]) if i < len(r) and r[i] != "" else np.nan for r in body])
-                for i, name in enumerate(header)}
+        columns = {name: [] for name in header}
+        for line, row in enumerate(body, start=2):
+            try:
+                for i, name in enumerate(header):
+                    columns[name].append(float(row[i]) if i < len(row) and row[i] != "" else np.nan)
+            except ValueError:
+                raise ValueError(f"line {line} is not a row of numbers ({','.join(row)[:40]!r})") from None
+        return {name: np.array(values) for name, values in columns.items()}
     except (OSError, ValueError, csv.Error) as e:
-        raise ReportError(f"cannot read {path}: {e}") from None
+        raise LeftOut(f"cannot read {path}: {e}") from None
 
 
 def load_run(run_dir, label_by=()):
+    """One run folder read back; LeftOut where one of its files cannot be read."""
+    path = os.path.join(run_dir, "config.json")
     try:
-        with open(os.path.join(run_dir, "config.json")) as f:
+        with open(path) as f:
             config = json.load(f)
     except (OSError, ValueError) as e:
-        raise ReportError(f"cannot read run folder {run_dir}: config.json: {e}") from None
+        raise LeftOut(f"cannot read {path}: {e}") from None
     for key in ["env", "num_members", "reset_interval", "replay_ratio", "total_timesteps"]:
-        if config.get(key) is None:
-            raise ReportError(f"cannot read run folder {run_dir}: config.json has no '{key}' "
-                              f"(not a run of rde_sac.py, rde_dqn.py or rde_wcsac.py)")
+        if not isinstance(config, dict) or config.get(key) is None:
+            raise LeftOut(f"{path} has no '{key}' (not a run of rde_sac.py, rde_dqn.py or rde_wcsac.py)")
     evals = read_columns(os.path.join(run_dir, "evals.csv"), ["global_step", "return_mean"])
     order = np.argsort(evals["global_step"], kind="stable")
     evals = {k: v[order] for k, v in evals.items()}
     resets = read_columns(os.path.join(run_dir, "resets.csv"), ["global_step", "member"], optional=True)
-    return {"dir": run_dir, "config": config, "algo": base_algorithm(config), "family": method_family(config),
-            "method": method_label(config, label_by), "task": str(config["env"]),
-            "env_id": str(config.get("env_id") or config["env"]), "rr": float(config["replay_ratio"]),
-            "seed": config.get("seed"), "total": int(config["total_timesteps"]), "evals": evals,
-            "progress": read_columns(os.path.join(run_dir, "progress.csv"), ["global_step"], optional=True),
-            "resets": resets.get("global_step", np.array([])), "reset_members": resets.get("member", np.array([])),
-            "safe": "cost_mean" in evals, "complete": is_complete(evals, config["total_timesteps"])}
+    progress = read_columns(os.path.join(run_dir, "progress.csv"), ["global_step"], optional=True)
+    try:
+        return {"dir": run_dir, "config": config, "algo": base_algorithm(config), "family": method_family(config),
+                "method": method_label(config, label_by), "task": str(config["env"]),
+                "env_id": str(config.get("env_id") or config["env"]), "rr": float(config["replay_ratio"]),
+                "seed": config.get("seed"), "total": int(config["total_timesteps"]), "evals": evals,
+                "progress": progress, "resets": resets.get("global_step", np.array([])),
+                "reset_members": resets.get("member", np.array([])), "safe": "cost_mean" in evals,
+                "complete": is_complete(evals, config["total_timesteps"])}
+    except (TypeError, ValueError) as e:  # a setting that is not a number
+        raise LeftOut(f"{path}: {e}") from None
 
 
 def is_complete(evals, total_timesteps):
@@ -746,13 +758,17 @@ def plot_iqm(plt, path, algo, rows, ylabel, args):
 # ---------------------------------------------------------------------------------------------
 # The report: the runs read, then one section after another, each written to its own file and to report.md
 # ---------------------------------------------------------------------------------------------
+# config.json's keys that say where a run logged and how it showed, not what it ran
+NOT_SETTINGS = {"log_dir", "argv", "resume", "overwrite", "progress_bar", "tensorboard", "threads", "cuda", "device"}
+
+
 def load_runs(args):
     """The runs to report; every run folder left out is named on stderr with the reason, one line each."""
     runs, kept = [], []
     for d in find_run_dirs(args.paths):
         try:
             runs.append(load_run(d, args.label_by))
-        except CutLog as e:
+        except LeftOut as e:
             print(f"report.py: left out {d}: {e}", file=sys.stderr)
     for r in runs:
         if not len(r["evals"]["global_step"]):
@@ -764,7 +780,14 @@ def load_runs(args):
             continue
         print(f"report.py: left out {r['dir']}: {why}", file=sys.stderr)
     if not kept:
-        raise ReportError("no run with evaluations to report (all runs incomplete or without evals.csv rows)")
+        raise ReportError("no run to report: every run folder was left out (the lines above say why)")
+    same = {}
+    for r in kept:  # a copied run folder would count as one more seed
+        same.setdefault(json.dumps({k: v for k, v in r["config"].items() if k not in NOT_SETTINGS}, sort_keys=True,
+                                   default=str), []).append(r["dir"])
+    for dirs in (d for d in same.values() if len(d) > 1):
+        print(f"report.py: {len(dirs)} runs of the same settings and seed (copies?), each counted as a run: "
+              f"{', '.join(dirs)}", file=sys.stderr)
     return kept
 
 
@@ -780,14 +803,31 @@ def write_text(path, text):
         f.write(text)
 
 
+# The names of the files report.py writes (the table of docs/report.md)
+REPORT_FILES = re.compile(r"(report|iqm|collapse|collapse_runs|normalisation)\.md|(runs|scores|iqm|paper|safety_runs|"
+                          r"collapse_resets)\.csv|(scores|cost|safety)_(SAC|DQN|WCSAC)\.md|iqm_(SAC|DQN|WCSAC)\.png|"
+                          r"(curves|critic)_.+_rr[^_]+\.png|p_select_.+_rr[^_]+_.+\.png")
+
+
+def remove_older_report(out):
+    """Where `out` holds a report of report.py's (its report.md says so), the files of it, told by their names, go
+    before a new one is written, so that none is left from runs or tasks no longer reported; no other file."""
+    try:
+        with open(os.path.join(out, "report.md")) as f:
+            ours = f.readline() == "# RDE report\n"
+    except (OSError, UnicodeDecodeError):
+        return
+    for name in sorted(os.listdir(out)) if ours else []:
+        if REPORT_FILES.fullmatch(name) and os.path.isfile(os.path.join(out, name)):
+            os.remove(os.path.join(out, name))
+
+
 def report(args):
     runs = load_runs(args)
-    try:
-        os.makedirs(args.out, exist_ok=True)
-    except OSError as e:
-        raise ReportError(f"cannot write the report into {args.out} ({e.strerror})") from None
     plt = import_pyplot() if args.figures else None
     table = read_random_scores(args.random_scores) if args.random_scores else None
+    os.makedirs(args.out, exist_ok=True)  # from here on an OSError is one of writing (main)
+    remove_older_report(args.out)
     randoms = {t: random_score(t, rs, table) for (t,), rs in group(runs, "task").items()}
     write_runs_csv(runs, args)
     page = ["# RDE report\n", f"{len(runs)} runs from {', '.join(args.paths)}: {len(randoms)} task(s), methods "
@@ -1081,6 +1121,10 @@ def main(argv=None):
         out = report(args)
     except ReportError as e:  # bad input found while reading the runs: one line and exit status 2, as argparse's
         print(f"report.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as e:  # writing the report (reading the runs raises ReportError): a read-only --out, a full disk
+        why = f"{e.strerror}: {e.filename}" if e.filename else str(e)
+        print(f"report.py: error: cannot write the report into {args.out} ({why})", file=sys.stderr)
         sys.exit(2)
     print(f"report.py: wrote {out}/report.md", file=sys.stderr)
     return out

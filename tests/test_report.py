@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -512,14 +513,6 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     cases.append(([str(tmp_path / "empty")], "no run folders"))
     cases.append(([str(tmp_path / "nowhere")], "no such folder"))
-    bad = tmp_path / "bad"
-    bad.mkdir()
-    (bad / "config.json").write_text("{not json")
-    cases.append(([str(bad)], "cannot read run folder"))
-    half = write_run(tmp_path / "half", {}, [(100, 1.0)])
-    with open(os.path.join(half, "evals.csv"), "w") as f:
-        f.write("global_step,return_std\n100,0\n")
-    cases.append(([str(half)], "no column return_mean"))
     table = tmp_path / "r.csv"
     table.write_text("name,value\n")
     good = write_run(tmp_path / "good", {}, [(100, 1.0)])
@@ -531,6 +524,94 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert e.value.code == 2 and len(err) == 1, (argv, err)
         assert message in err[0] and err[0].startswith("report.py: error:"), (argv, err)
+
+
+def garble(path, how):
+    """A run's file spoiled as `how` says: a garbage line in the middle of progress.csv, config.json unreadable,
+    not a run's, or with a setting that is not a number, evals.csv without its return column."""
+    if how == "garbage line":
+        rows = (path / "progress.csv").read_text().splitlines(keepends=True)
+        (path / "progress.csv").write_text("".join(rows[:2] + ["\x00garbage\x07,\n"] + rows[2:]))
+        return "progress.csv: line 3 is not a row of numbers"
+    if how == "no column":
+        (path / "evals.csv").write_text("global_step,return_std\n100,0\n")
+        return "evals.csv: no column return_mean"
+    config = {"not json": "{not json", "not a run": "[1, 2]", "not a number": json.dumps(
+        {**json.loads((path / "config.json").read_text()), "num_members": "two"})}[how]
+    (path / "config.json").write_text(config)
+    return "config.json"
+
+
+@pytest.mark.parametrize("how", ["garbage line", "not json", "not a run", "not a number", "no column"])
+def test_a_run_with_a_file_that_cannot_be_read_is_left_out_and_named_and_the_rest_reported(hand_made, tmp_path,
+                                                                                              capsys, how):
+    """One spoiled file of one run used to refuse the whole report: that run is left out with one line, as a run
+    whose last row was cut; a report of that run alone is refused in one line after it."""
+    spoiled = hand_made / "task-a" / "rde" / "s1"
+    what = garble(spoiled, how)
+    out = tmp_path / "out"
+    REP.main([str(hand_made), "--out", str(out), "--no-figures", "--reps", "50"])
+    err = [line for line in capsys.readouterr().err.splitlines() if "left out" in line]
+    assert len(err) == 1 and err[0].startswith(f"report.py: left out {spoiled}: ") and what in err[0], err
+    dirs = {r["dir"] for r in read_csv(out / "runs.csv")}
+    assert str(spoiled) not in dirs and str(hand_made / "task-a" / "rde" / "s2") in dirs
+    with pytest.raises(SystemExit) as e:
+        REP.main([str(spoiled), "--out", str(tmp_path / "alone"), "--no-figures"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err[0].startswith(f"report.py: left out {spoiled}: ") and err[1:] == [
+        "report.py: error: no run to report: every run folder was left out (the lines above say why)"]
+
+
+def test_an_out_that_cannot_be_written_is_a_one_line_error(hand_made, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    if os.geteuid() == 0:  # root writes into a read-only folder: report.py's own open refuses, as the folder would
+        def refuse(path, mode="r", *args, **kwargs):
+            if "w" in mode and str(path).startswith(str(out)):
+                raise PermissionError(13, "Permission denied", str(path))
+            return open(path, mode, *args, **kwargs)
+        monkeypatch.setattr(REP, "open", refuse, raising=False)
+    else:
+        out.chmod(0o555)
+    try:
+        with pytest.raises(SystemExit) as e:
+            REP.main([str(hand_made), "--out", str(out), "--no-figures", "--reps", "50"])
+    finally:
+        out.chmod(0o755)
+    assert e.value.code == 2 and capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"report.py: error: cannot write the report into {out} (Permission denied: {out / 'runs.csv'})")
+
+
+def test_an_older_reports_files_are_removed_and_no_other(hand_made, tmp_path):
+    """A report into the folder of an older one removes the files of that report, told by their names (a figure of a
+    task no longer reported would sit beside the new ones), and no file of the user's."""
+    out = tmp_path / "out"
+    REP.main([str(hand_made), "--out", str(out), "--reps", "50"] + ([] if _has_matplotlib() else ["--no-figures"]))
+    stale = ["curves_gone-task_rr1.png", "critic_gone_rr1.png", "p_select_gone_rr2_RDE+SAC.png", "iqm_DQN.png",
+             "scores_DQN.md", "paper.csv"]
+    users = ["notes.md", "my_figure.png", "scores_notes.md", "curves.png", "runs.csv.bak"]
+    for name in stale + users:
+        (out / name).write_text("x")
+    (out / "mine").mkdir()
+    REP.main([str(hand_made), "--out", str(out), "--no-figures", "--reps", "50"])
+    left = set(os.listdir(out))
+    assert not left & set(stale) and set(users) | {"mine"} <= left
+    assert not any(name.endswith(".png") and name not in users for name in left)  # --no-figures: none of the old
+    assert {"report.md", "runs.csv", "scores_SAC.md", "collapse.md"} <= left
+    other = tmp_path / "other"  # not a report's folder (no report.md of report.py's): nothing removed
+    other.mkdir()
+    (other / "curves_x_rr1.png").write_text("x")
+    REP.main([str(hand_made), "--out", str(other), "--no-figures", "--reps", "50"])
+    assert (other / "curves_x_rr1.png").exists()
+
+
+def test_runs_of_the_same_settings_and_seed_are_named(hand_made, tmp_path, capsys):
+    """A copy of a run folder would count as one more seed without a word."""
+    copy = hand_made / "task-b" / "x" / "s1-copy"
+    shutil.copytree(hand_made / "task-b" / "x" / "s1", copy)
+    REP.main([str(hand_made), "--out", str(tmp_path / "out"), "--no-figures", "--reps", "50"])
+    assert (f"report.py: 2 runs of the same settings and seed (copies?), each counted as a run: "
+            f"{hand_made / 'task-b' / 'x' / 's1'}, {copy}") in capsys.readouterr().err.splitlines()
 
 
 def test_bad_input_from_the_command_line_exits_with_one_line(tmp_path):
