@@ -306,8 +306,8 @@ def run_local(runs, workers):
     """Skip complete runs, resume those with a checkpoint, move other interrupted ones aside and rerun them,
     start the rest, K at a time (prepare). Each run's stdout and stderr go to <run folder>/sweep.log (appended on a
     resume). SIGTERM or SIGINT goes on to the runs, which stop at a checkpoint (a second one kills them); no run
-    starts after it, and once they have exited sweep.py exits 128 + the signal's number. Returns the number of
-    failed runs."""
+    starts after it, and once they have exited sweep.py ends by the same signal. Returns the number of failed
+    runs."""
     todo, running = [], []
     for folder, argv in runs:
         action, line = prepare(folder, argv)
@@ -380,7 +380,9 @@ def run_local(runs, workers):
               f"started, {states.count('complete')} complete, {states.count('resumable')} resumable, "
               f"{states.count('interrupted')} interrupted; sweep.py --run again goes on from there", file=sys.stderr,
               flush=True)
-        sys.exit(128 + signals[0])  # as a shell reports a process stopped by that signal
+        signal.signal(signals[0], signal.SIG_DFL)  # ended by the signal itself, so that a shell script running
+        os.kill(os.getpid(), signals[0])           # sweep.py stops too (as it does after a KeyboardInterrupt)
+        sys.exit(128 + signals[0])
     if failed:
         print(f"{len(failed)} of {len(todo)} runs FAILED: {', '.join(failed)}", file=sys.stderr, flush=True)
     if running:

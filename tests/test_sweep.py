@@ -471,7 +471,7 @@ def gone(pid):
 def test_a_signal_to_the_sweep_goes_on_to_its_run_which_it_waits_for(signal_stub, tmp_path, signum):
     """Killed alone, the sweep would leave its run training as an orphan, and a sweep started again would train a
     second run beside it: the signal goes on to the run, the sweep waits for its checkpoint, starts no other run,
-    and exits 128 + the signal with one line."""
+    and says so in one line; then it ends by that signal, so that a shell script running it stops too."""
     root = tmp_path / "r"
     first, second = root / "stub/e/SAC_rr1/seed1", root / "stub/e/SAC_rr1/seed2"
     sweep = sweep_process(signal_stub, root, "--seeds", "1", "2", "--workers", "1")
@@ -479,7 +479,7 @@ def test_a_signal_to_the_sweep_goes_on_to_its_run_which_it_waits_for(signal_stub
     sweep.send_signal(signum)
     out, err = finish(sweep)
     name = signal.Signals(signum).name
-    assert sweep.returncode == 128 + signum, (out, err)
+    assert sweep.returncode == -signum, (out, err)
     assert (first / "signal").read_text() == f"{name}\n"  # passed on, once
     assert (first / "checkpoint.pt").exists() and gone(pid)  # waited for
     assert not second.exists()  # not started after the signal
@@ -499,7 +499,7 @@ def test_a_second_signal_kills_the_runs(signal_stub, tmp_path):
         time.sleep(0.05)
     sweep.send_signal(signal.SIGTERM)
     out, err = finish(sweep, timeout=20)
-    assert gone(pid) and sweep.returncode == 128 + signal.SIGTERM
+    assert gone(pid) and sweep.returncode == -signal.SIGTERM
     assert "sweep.py: SIGTERM: runs killed" in out and len(err.splitlines()) == 1
     assert (folder / "signal").read_text() == "SIGTERM\n" and not (folder / "checkpoint.pt").exists()
 
@@ -533,3 +533,21 @@ def test_slurm_task_passes_its_signal_on_waits_and_requeues_after_a_new_checkpoi
         assert (tmp_path / "scontrol").read_text() == "requeue 77_0\n" and "requeued" in out
     elif signame == "USR1":
         assert "not requeued: the run wrote no checkpoint in this task" in out
+
+
+def test_a_shell_script_running_the_sweep_stops_with_it(signal_stub, tmp_path):
+    """A Ctrl-C reaches the shell and the sweep: the shell goes on after a program that exited of itself, so the sweep
+    must end by the signal, not exit 130, or a script of several sweeps (benchmarks/*.sh) would start the next."""
+    script = tmp_path / "two.sh"
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import sweep; "
+            "sweep.SUITES['stub'] = {'script': sys.argv[2], **%r}; sweep.main(sys.argv[3:])" % STUB_SUITE)
+    sweep = shlex.join([sys.executable, "-c", code, ROOT, str(signal_stub), "--suite", "stub", "--methods", "X",
+                        "--run", "--seeds", "1", "--root"])
+    script.write_text(f"{sweep} {tmp_path}/one\n{sweep} {tmp_path}/two\n")
+    shell = subprocess.Popen(["bash", "-c", f"bash {script}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, start_new_session=True)  # its own process group, for the Ctrl-C
+    started(tmp_path / "one/stub/e/SAC_rr1/seed1", shell)
+    os.killpg(shell.pid, signal.SIGINT)
+    finish(shell)
+    assert (tmp_path / "one/stub/e/SAC_rr1/seed1/signal").read_text() == "SIGINT\n"
+    assert not (tmp_path / "two").exists()
