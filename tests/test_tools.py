@@ -33,8 +33,9 @@ def test_the_gpu_check_runs_its_commands_here_on_the_cpu(tmp_path):
 def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
     """benchmarks/common.py flops_per_step, from which the throughput benchmarks' floor comes: the difference of
     two runs of main() is exactly one SAC update and one action choice per env step (set-up, random steps and
-    the final evaluation cancel), and a second member doubles it, so that N = 2's count less N = 1's (what
-    print_cost_table takes for one member) is one member's count."""
+    the final evaluation cancel), and a second member doubles it but for the oldest member's critic scoring the N
+    proposals (the composite action's, asked at every step once N > 1), so that N = 2's count less N = 1's (what
+    print_cost_table takes for one member) is one member's count and that judge's few products."""
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
     import numpy as np
     import torch
@@ -52,7 +53,12 @@ def test_the_benchmarks_floor_counts_one_env_steps_matrix_products():
         R.sac_update(ens, R.make_optimizers(ens, 3e-4), rb.sample(32), 0.99, 0.005, -1.0)
         R.composite_action(ens, torch.zeros(3), 1.0, 0)
     assert one == counter.get_total_flops() > 0
-    assert flops_per_step(R, flags + ["--num-members", "2"], learning_starts=40, steps=5) == 2 * one
+    ens2 = R.Ensemble(2, 3, 1, 16, -2 * np.ones(1), 2 * np.ones(1), 1.0)
+    with FlopCounterMode(display=False) as judge:
+        ens2.q(torch.zeros(3), torch.zeros(2, 1), member=0)  # the oldest member's twins on the 2 proposals
+    assert 0 < judge.get_total_flops() < one / 100
+    two = flops_per_step(R, flags + ["--num-members", "2"], learning_starts=40, steps=5)
+    assert two == 2 * one + judge.get_total_flops()
 
 
 def test_the_benchmarks_before_runs_another_checkouts_script_beside_this_one(tmp_path, capsys):
