@@ -20,6 +20,7 @@ import logging
 import math
 import os
 import random
+import signal
 import sys
 import time
 from fractions import Fraction
@@ -433,7 +434,7 @@ def main(argv=None):
                      *[f"alpha_{k}" for k in range(N)], *[f"p_select_{k}" for k in range(N)]],
         "evals": ["global_step", "return_mean", "return_std"], "resets": ["global_step", "grad_step", "member"]},
         STATS, f"{args.method} on {args.env} ({args.env_id}), N={N}, RR={args.replay_ratio}, device={device}")
-    checkpoint = os.path.join(log.run_dir, "checkpoint.pt")
+    checkpoint, model = os.path.join(log.run_dir, "checkpoint.pt"), os.path.join(log.run_dir, "model.pt")
     try:
         reset_due(ens, optimizers, loop, args.reset_interval, rr, log)  # a checkpoint comes before its step's resets
         obs, _ = env.reset(seed=episode_seed(args.seed, 0, loop.episode))
@@ -470,22 +471,24 @@ def main(argv=None):
                 start = time.time()
                 log.evaluation(loop, evaluate(ens, eval_env, args.eval_episodes, args.beta, loop.num_resets, device,
                                               args.seed, t), time.time() - start)
-            # Checkpoints fall on episode ends, so that a resumed run starts where this one would go on.
-            if ((terminated or truncated) and args.checkpoint_interval
-                    and t // args.checkpoint_interval > loop.checkpointed_at // args.checkpoint_interval):
+            # Checkpoints fall on episode ends (a resumed run goes on from there); a signal's stops the run.
+            every = args.checkpoint_interval
+            if (terminated or truncated) and (log.signal or every and t // every > loop.checkpointed_at // every):
                 loop.checkpointed_at = t
                 save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
-            if t == args.total_timesteps and args.save_model:
-                save_model(os.path.join(log.run_dir, "model.pt"), ens, args)
+                if log.signal and t < args.total_timesteps:
+                    log.stop(loop)
+            if t == args.total_timesteps and args.save_model:  # written, then renamed: never a half-written model.pt
+                torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, model + ".tmp")
+                os.replace(model + ".tmp", model)
             reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
             log.bar.update(1)
     except KeyboardInterrupt:
         print(f"\ninterrupted; logs so far are in {log.run_dir}", file=sys.stderr)
         sys.exit(130)
     finally:
-        log.close()
-        env.close()
-        eval_env.close()
+        for closing in (log, env, eval_env):
+            closing.close()
     return log.run_dir
 
 
@@ -573,22 +576,15 @@ def load_checkpoint(path, ens, optimizers, rb, fresh):
     return SimpleNamespace(**{k: v.to(device) if torch.is_tensor(v) else v for k, v in state["loop"].items()})
 
 
-def save_model(path, ens, args):
-    torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, path + ".tmp")
-    os.replace(path + ".tmp", path)  # atomic: never a half-written model.pt
-
-
 # ----------------------------------------------------------------------------- the same in every script
 def resumed(p, args, script, parse_args):
-    """--resume RUN_DIR: config.json's argv parsed again, every check included, with today's --cuda and --progress-bar.
-    Refused in one line: other flags today, no recorded argv, or argv now giving values other than config.json's."""
+    """--resume RUN_DIR: config.json's argv parsed again (today's --cuda, --progress-bar), or one line refusing it."""
     defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
     today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
     if today:
         fail(f"a run goes on with its own settings: leave out --{', --'.join(today).replace('_', '-')}")
     try:
-        with open(os.path.join(args.resume, "config.json")) as f:
-            config = json.load(f)
+        config = json.loads(open(os.path.join(args.resume, "config.json")).read())
     except (OSError, ValueError) as e:
         fail(f"cannot read its config.json ({type(e).__name__})")
     if not isinstance(config, dict) or config.get("script") != script:
@@ -600,6 +596,9 @@ def resumed(p, args, script, parse_args):
                sorted({*config, *run} - {"device", "cuda", "progress_bar"}) if run.get(k, "?") != config.get(k, "?")]
     if changed:
         fail(f"its command line now gives {', '.join(changed)}; resume it with the {script}.py that started it")
+    evals, end = os.path.join(args.resume, "evals.csv"), run["total_timesteps"]  # a finished run evaluated at its end
+    if os.path.isfile(evals) and (open(evals).read().split() or [""])[-1].startswith(f"{end},"):
+        fail(f"the run is complete, at step {end}; nothing was changed")
     return argparse.Namespace(**{**run, "resume": args.resume, "cuda": args.cuda, "progress_bar": args.progress_bar})
 
 
@@ -611,8 +610,7 @@ def read_checkpoint(path, script, num_members):
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
     except FileNotFoundError:
-        usage_error(f"{os.path.dirname(path)} has no checkpoint to resume from: the first is written at the first "
-                    f"episode end after --checkpoint-interval steps (0: none)")
+        usage_error(f"{os.path.dirname(path)} has no checkpoint: one is written every --checkpoint-interval steps")
     except Exception as e:
         usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
     if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
@@ -621,8 +619,7 @@ def read_checkpoint(path, script, num_members):
 
 
 def claim_run_dir(args, device):
-    """The run folder, locked until this process ends, however it ends. A new run refuses one holding another run's
-    logs unless --overwrite (which removes them), then writes config.json. Returns folder and lock."""
+    """The run folder, locked till the process ends; another run's logs in it are refused unless --overwrite."""
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -646,8 +643,7 @@ def claim_run_dir(args, device):
 
 
 class RunLog:
-    """progress.csv (a row per training episode), evals.csv and resets.csv, each row flushed as written; TensorBoard
-    (--tensorboard); the bar and the lines above it. On --resume each CSV is cut to the bytes the checkpoint counts."""
+    """The CSVs (a row flushed as written; on --resume cut to the checkpoint's bytes), TensorBoard, the bar, signals."""
 
     def __init__(self, args, device, loop, fields, stats, title):
         try:
@@ -658,15 +654,11 @@ class RunLog:
         paths = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}
         for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
             if not os.path.isfile(path) or os.path.getsize(path) < loop.log_bytes[name]:
-                usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start the run "
-                            f"again in another folder")
+                usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start again")
         self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
         self.writers = {name: csv.DictWriter(f, fields[name], lineterminator="\n") for name, f in self.files.items()}
-        for name, f in self.files.items():
-            if args.resume:
-                f.truncate(loop.log_bytes[name])  # the rows written after the checkpoint go
-            else:
-                self.write(loop, name, None)
+        for name, f in self.files.items():  # on --resume the rows written after the checkpoint go
+            f.truncate(loop.log_bytes[name]) if args.resume else self.write(loop, name, None)
         self.tb = tb and tb(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
         print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
               file=sys.stderr, flush=True)  # on its own line, before the bar
@@ -677,6 +669,12 @@ class RunLog:
         torch.set_num_threads(fixed or torch.get_num_threads())
         self.seen = None if fixed or not os.path.exists("/proc/stat") else fit_threads()
         self.last_row = [time.time(), loop.global_step]  # SPS since then; an evaluation moves the time on
+        self.signal, self.prior = None, {s: signal.signal(s, self.on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def on_signal(self, signum, frame):  # SIGTERM or Ctrl-C: checkpoint at the episode's end, stop; Ctrl-C twice: now
+        if self.signal and signum == signal.SIGINT:  # (a SIGTERM may come twice: the job's shell passes Slurm's on)
+            raise KeyboardInterrupt
+        self.signal = self.signal or signum
 
     def write(self, loop, name, row, line=None):
         """A row of log `name` (None: its header), its numbers to TensorBoard, and `line` printed above the bar."""
@@ -691,8 +689,7 @@ class RunLog:
             self.bar.write(f"step {loop.global_step}: {line}")
 
     def episode(self, loop, extra):
-        """The progress.csv row of the episode that ended: its return, the mean update stats, the members chosen, env
-        steps per second since the last row; then the sums start again for the next episode."""
+        """progress.csv's row of the episode that ended: return, mean update stats, members chosen, SPS; sums reset."""
         counts, (start, step), now = loop.chosen_counts.tolist(), self.last_row, time.time()
         row = {"global_step": loop.global_step, "grad_step": loop.grad_step, "episodic_return": loop.ep_return,
                "episodic_length": loop.ep_length, "SPS": round((loop.global_step - step) / max(now - start, 1e-9), 1),
@@ -716,12 +713,17 @@ class RunLog:
         self.write(loop, "evals", {"global_step": loop.global_step, **row},
                    "eval " + ", ".join(f"{k} {v:.2f}" for k, v in row.items()))
 
-    def stop(self, loop, what):  # a value that is not finite: one line, exit status 1, logs and checkpoint kept
+    def stop(self, loop, what=None):  # one line: `what` is not finite (exit 1), or a signal's checkpoint is written
         self.bar.close()
-        sys.exit(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs "
-                 f"and its last checkpoint are kept in {self.run_dir}")
+        print(f"step {loop.global_step}: {what} is not finite: the training diverged (a smaller --lr?); its logs and "
+              f"its last checkpoint are kept in {self.run_dir}" if what else f"step {loop.global_step}: stopped by "
+              f"{signal.Signals(self.signal).name}, checkpointed at the episode's end: --resume {self.run_dir} goes on",
+              file=sys.stderr)
+        sys.exit(1 if what else 128 + self.signal)  # a signal's: 128 + its number, as a shell reports it
 
     def close(self):
+        for s, handler in self.prior.items():
+            signal.signal(s, handler)
         os.close(self.lock)
         for f in [self.bar, *self.files.values(), *([self.tb] if self.tb else [])]:
             f.close()
@@ -731,8 +733,7 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 
 def fit_threads(seen=None):
-    """torch's CPU threads: the cores left free by other processes' busy ticks in /proc/stat since the look `seen`
-    (docs/speed.md: torch's one per core spins against a busy process). A run starts on one; returns this look."""
+    """torch's threads: the cores other processes left free since the look `seen` (/proc/stat; docs/speed.md)."""
     with open("/proc/stat") as f:
         ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")

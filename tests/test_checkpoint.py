@@ -104,6 +104,9 @@ def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(r
     at = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["global_step"]
     assert 400 <= at < 650  # the only checkpoint falls among the random steps
     uninterrupted = logs(run_dir)
+    evals = os.path.join(run_dir, "evals.csv")  # a run killed before its last evaluation: not complete
+    rows = open(evals).readlines()
+    open(evals, "w").write("".join(rows[:-1]))
     load(script).main(["--resume", run_dir, "--no-progress-bar"])  # rewinds to the checkpoint, runs the rest again
     assert logs(run_dir) == uninterrupted
 
@@ -130,6 +133,84 @@ def test_resume_refuses_what_it_cannot_honour_in_one_line_and_leaves_the_folder_
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
         assert folder_digest(run_dir) == before
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_checkpoints_at_the_episodes_end_and_the_resumed_run_writes_the_uninterrupted_logs(
+        reference, tmp_path, monkeypatch, signum):
+    """SIGTERM (a scheduler's preemption or time limit) or SIGINT (Ctrl-C) mid-episode: the run goes on to the
+    episode's end, writes a checkpoint there (the interval's is 400 steps: none due), exits 128 + the signal's number
+    with one line naming --resume, and the resumed run's logs are the uninterrupted run's."""
+    script, ref_dir = reference
+    R, run_dir, calls = load(script), str(tmp_path / "signalled"), []
+    due = R.num_updates_due  # asked at every step (twice once learning starts)
+
+    def signalled(*args):  # about step 500: past the first checkpoint, in the middle of an episode
+        calls.append(1)
+        if len(calls) == 800:
+            os.kill(os.getpid(), signum)
+        return due(*args)
+    monkeypatch.setattr(R, "num_updates_due", signalled)
+    with pytest.raises(SystemExit) as stop:
+        R.main(TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", run_dir])
+    monkeypatch.undo()
+    assert stop.value.code == 128 + signum and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    at = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["global_step"]
+    episode_ends = [int(r["global_step"]) for r in read_csv(os.path.join(ref_dir, "progress.csv"))]
+    assert at in episode_ends and at == int(read_csv(os.path.join(run_dir, "progress.csv"))[-1]["global_step"]) < TOTAL
+    R.main(["--resume", run_dir, "--no-progress-bar"])
+    assert logs(run_dir) == logs(ref_dir)
+
+
+@pytest.mark.parametrize("second, code", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + signal.SIGTERM)])
+def test_ctrl_c_after_a_signal_stops_the_run_at_once_and_sigterm_twice_at_the_episodes_end(reference, tmp_path,
+                                                                                            monkeypatch, second, code):
+    """Slurm's SIGTERM can reach a run twice (from Slurm and from the job's shell, which passes it on): still one
+    request, checkpointed at the episode's end; a Ctrl-C after it is the user's 'now' (exit 130, no checkpoint)."""
+    script, _ = reference
+    R, calls, run = load(script), [], tmp_path / "run"
+    due = R.num_updates_due
+
+    def signalled_twice(*args):  # before step 400: no checkpoint yet
+        calls.append(1)
+        if len(calls) in (250, 251):
+            os.kill(os.getpid(), signal.SIGTERM if len(calls) == 250 else second)
+        return due(*args)
+    monkeypatch.setattr(R, "num_updates_due", signalled_twice)
+    with pytest.raises(SystemExit) as stop:
+        R.main(TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", str(run)])
+    assert stop.value.code == code and os.path.exists(run / "checkpoint.pt") == (second == signal.SIGTERM)
+
+
+def test_sigterm_to_the_command_line_run_is_one_line_and_resumes_to_the_same_logs(tmp_path):
+    """As Slurm sends it: kill -TERM to the process, mid-run."""
+    ref, run = str(tmp_path / "whole"), str(tmp_path / "run")
+    flags = [*TINY["rde_sac"], "--total-timesteps", "1000", "--checkpoint-interval", "0"]
+    load("rde_sac").main(flags + ["--log-dir", ref])
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "rde_sac.py"), *flags, "--log-dir", run],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    progress, deadline = os.path.join(run, "progress.csv"), time.time() + 240
+    while proc.poll() is None and time.time() < deadline and (
+            not os.path.exists(progress) or len(open(progress).readlines()) < 3):  # the header and two episodes
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=240)[1].strip().splitlines()
+    assert proc.returncode == 128 + signal.SIGTERM and err[-1].endswith(f"--resume {run} goes on"), err
+    assert "stopped by SIGTERM" in err[-1] and "Traceback" not in "".join(err)
+    r = run_cli("rde_sac", "--resume", run, "--no-progress-bar")
+    assert r.returncode == 0, r.stderr
+    assert logs(run) == logs(ref)
+
+
+def test_resume_of_a_finished_run_says_it_is_complete_and_changes_nothing(reference, tmp_path):
+    script, ref_dir = reference
+    run_dir = str(tmp_path / "finished")
+    shutil.copytree(ref_dir, run_dir)
+    before = folder_digest(run_dir)
+    r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"{script}.py: error: --resume {run_dir}: the run is complete, at step {TOTAL}; nothing was changed"]
+    assert folder_digest(run_dir) == before
 
 
 def test_resume_without_the_buffer_runs_on(reference, tmp_path):
