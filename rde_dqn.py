@@ -744,9 +744,6 @@ def resumed(p, args, script, parse_args):
                sorted({*config, *run} - {"device", "cuda", "progress_bar"}) if run.get(k, "?") != config.get(k, "?")]
     if changed:
         fail(f"its command line now gives {', '.join(changed)}; resume it with the {script}.py that started it")
-    evals, end = os.path.join(args.resume, "evals.csv"), run["total_timesteps"]  # a finished run evaluated at its end
-    if os.path.isfile(evals) and (open(evals).read().split() or [""])[-1].startswith(f"{end},"):
-        fail(f"the run is complete, at step {end}; nothing was changed")
     return argparse.Namespace(**{**run, "resume": args.resume, "cuda": args.cuda, "progress_bar": args.progress_bar})
 
 
@@ -803,6 +800,8 @@ class RunLog:
         for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
             if not os.path.isfile(path) or os.path.getsize(path) < loop.log_bytes[name]:
                 usage_error(f"{path} is shorter than its checkpoint counts: it was cut or replaced; start again")
+        if args.resume and (open(paths["evals"]).read().split() or [""])[-1].startswith(f"{args.total_timesteps},"):
+            usage_error(f"--resume {args.resume}: the run is complete, at step {args.total_timesteps}; nothing changed")
         self.files = {name: open(path, "a" if args.resume else "w", newline="") for name, path in paths.items()}
         self.writers = {name: csv.DictWriter(f, fields[name], lineterminator="\n") for name, f in self.files.items()}
         for name, f in self.files.items():  # on --resume the rows written after the checkpoint go

@@ -37,6 +37,13 @@ def tmp_run(tmp_path):
     return str(tmp_path / "run")
 
 
+def unfinished(run_dir):
+    """A finished run's folder made a run stopped before its last evaluation: --resume refuses a finished run."""
+    path = os.path.join(run_dir, "evals.csv")
+    rows = open(path).readlines()
+    open(path, "w").writelines(rows[:-1])
+
+
 def linear_stack(layers, k, twin=None):
     """Member k's (and twin's) layers of a batched MLP (rde_sac.py, rde_wcsac.py) as a separate nn.Linear stack
     with ReLUs, loaded with that member's weights."""

@@ -12,7 +12,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, load, read_csv, run_cli, stop_at_the_second_checkpoint
+from conftest import ROOT, load, read_csv, run_cli, stop_at_the_second_checkpoint, unfinished
 
 # Per script: tiny flags whose episodes end every few hundred steps, with resets and evaluations
 # on both sides of the checkpoints (every 400 steps, written at the next episode end).
@@ -104,9 +104,7 @@ def test_a_checkpoint_inside_the_initial_random_steps_resumes_to_the_same_logs(r
     at = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["global_step"]
     assert 400 <= at < 650  # the only checkpoint falls among the random steps
     uninterrupted = logs(run_dir)
-    evals = os.path.join(run_dir, "evals.csv")  # a run killed before its last evaluation: not complete
-    rows = open(evals).readlines()
-    open(evals, "w").write("".join(rows[:-1]))
+    unfinished(run_dir)
     load(script).main(["--resume", run_dir, "--no-progress-bar"])  # rewinds to the checkpoint, runs the rest again
     assert logs(run_dir) == uninterrupted
 
@@ -209,7 +207,7 @@ def test_resume_of_a_finished_run_says_it_is_complete_and_changes_nothing(refere
     before = folder_digest(run_dir)
     r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        f"{script}.py: error: --resume {run_dir}: the run is complete, at step {TOTAL}; nothing was changed"]
+        f"{script}.py: error: --resume {run_dir}: the run is complete, at step {TOTAL}; nothing changed"]
     assert folder_digest(run_dir) == before
 
 
@@ -220,7 +218,7 @@ def test_resume_without_the_buffer_runs_on(reference, tmp_path):
     state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert state["buffer"] is None
     rows_before = len(read_csv(os.path.join(run_dir, "progress.csv")))
-    # the completed run has nothing left to do; resuming it rewinds to the checkpoint and re-runs the rest
+    unfinished(run_dir)  # resuming rewinds to the checkpoint and runs the rest again
     load(script).main(["--resume", run_dir, "--no-progress-bar"])
     assert len(read_csv(os.path.join(run_dir, "progress.csv"))) == rows_before
     assert int(read_csv(os.path.join(run_dir, "evals.csv"))[-1]["global_step"]) == 900
@@ -343,6 +341,7 @@ def test_resume_refuses_a_log_shorter_than_its_checkpoint_counts_and_leaves_the_
         assert r.returncode == 2 and len(lines) == 1 and f"{path} is shorter than its checkpoint counts" in lines[0], r.stderr
         assert folder_digest(run_dir) == before
         open(path, "wb").write(whole)
+    unfinished(run_dir)
     r = run_cli(script, "--resume", run_dir, "--no-progress-bar")
     assert r.returncode == 0, r.stderr
 

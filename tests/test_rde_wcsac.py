@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import linear_stack, load, read_csv, run_cli
+from conftest import linear_stack, load, read_csv, run_cli, unfinished
 
 R = load("rde_wcsac")
 OBS, ACT = 3, 2
@@ -526,12 +526,14 @@ def test_rde_run_updates_resets_and_logs_costs(tmp_run):
 def test_resume_inside_the_random_phase_repeats_the_run(tmp_run):
     """tests/test_checkpoint.py resumes after learning starts; here the checkpoint (step 600, the first
     episode end after 500) comes before it (700), so the random actions after it must continue numpy's
-    stream. Resuming a finished run re-runs it from its last checkpoint: the logs must not change."""
+    stream. Resumed from its last checkpoint (its last evaluation cut, as if it had been stopped before it), the run
+    writes the same logs again."""
     flags = TINY + ["--total-timesteps", "800", "--learning-starts", "700", "--reset-interval", "800",
                     "--eval-interval", "400", "--checkpoint-interval", "500", "--log-dir", tmp_run]
     R.main(flags)
     logs = {name: read_csv(os.path.join(tmp_run, name)) for name in ["progress.csv", "evals.csv", "resets.csv"]}
     assert torch.load(os.path.join(tmp_run, "checkpoint.pt"), weights_only=False)["loop"]["global_step"] == 600
+    unfinished(tmp_run)
     R.main(["--resume", tmp_run, "--no-progress-bar"])
     for name, rows in logs.items():
         again = read_csv(os.path.join(tmp_run, name))
@@ -590,6 +592,7 @@ def test_tensorboard_gets_the_costs_and_a_resume_purges_its_later_events(tmp_run
     # a resume from the checkpoint at step 400 drops TensorBoard's later events and writes them again
     before = list(scalars)
     scalars.clear()
+    unfinished(tmp_run)
     R.main(["--resume", tmp_run, "--no-progress-bar"])
     assert purge_steps == [None, 401] and min(step for _, _, step in scalars) == 600
     assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "progress.csv"))] == [200, 400, 600]

@@ -341,8 +341,7 @@ def test_a_log_dir_that_cannot_be_a_folder_is_one_line(script, tmp_path):
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_resume_of_a_run_without_a_checkpoint_says_why(script, tmp_path):
     for interval in [1000, 0]:
-        message = ("has no checkpoint to resume from: the first is written at the first episode end after "
-                   "--checkpoint-interval steps (0: none)")
+        message = "has no checkpoint: one is written every --checkpoint-interval steps"
         run = str(tmp_path / str(interval))
         load(script).main(tiny(script, "--total-timesteps", 250, "--eval-interval", 250, "--checkpoint-interval",
                                interval, "--log-dir", run))
