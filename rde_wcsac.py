@@ -3,11 +3,10 @@
 Kim, Shin, Park, Sung, "Sample-Efficient and Safe Deep Reinforcement Learning via Reset Deep Ensemble Agents", NeurIPS
 2023, Sec. 5. N WCSAC agents (Yang et al., AAAI 2021: SAC with a Gaussian safety critic whose CVaR, Eq. 1, a Lagrange
 multiplier keeps under a cost limit) share a buffer, are reset in turn (Sec. 3.1) and act as one by p_safe = kappa
-p_select + (1 - kappa) p_select^c (Eq. 2 on the oldest member's Q, Eq. 3 on its CVaR). The RDE section lifts out
-whole (docs/porting.md): selection_probs, safe_selection_probs, draw_member, num_updates_due, num_resets_due,
-members_due, oldest_member. After bash setup_safety.sh:
+p_select + (1 - kappa) p_select^c (Eq. 2 on the oldest's Q, Eq. 3 on its CVaR). The RDE section lifts out whole
+(docs/porting.md): selection_probs, safe_selection_probs, draw_member, num_*_due, members_due, oldest_member. Run:
 
-    .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0                                      # RDE+WCSAC
+    .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0         # RDE+WCSAC (first: bash setup_safety.sh)
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1                      # SR+WCSAC
     .venv-safety/bin/python rde_wcsac.py --env SafetyPointGoal1-v0 --num-members 1 --reset-interval 0   # WCSAC
 """
