@@ -114,13 +114,9 @@ def arguments():
     g("--eval-interval", type=number(int, 1), default=20_000, help="env steps between evaluations (Table 9: epoch)")
     g("--eval-episodes", type=number(int, 1), default=5, help="episodes per evaluation")
     g("--log-dir", default=None, help="run folder; None: runs/<env>__<exp-name>__<seed>__<time>")
-    g("--overwrite", action="store_true", help="replace the logs of another run in --log-dir (else refused)")
-    g("--tensorboard", action=on_off, default=False, help="also write TensorBoard scalars (pip install tensorboard)")
     g("--progress-bar", action=on_off, default=True, help="show a progress bar")
     g("--threads", type=count, default=0, help="torch's CPU threads; 0: the cores other processes leave free")
-    g("--save-model", action=on_off, default=False, help="write the final weights to <log-dir>/model.pt")
     g("--checkpoint-interval", type=count, default=100_000, help="env steps per checkpoint (at episode ends); 0: none")
-    g("--checkpoint-buffer", choices=["yes", "no"], default="yes", help="'no': a resumed run's buffer starts empty")
     g("--resume", metavar="RUN_DIR", help="continue RUN_DIR's run, its own flags but --cuda, --progress-bar")
     return p
 
@@ -228,10 +224,9 @@ class Ensemble(nn.Module):
 
 
 class EnsembleAdam:
-    """torch.optim.Adam over parameters whose dim 0 is the member, with a step count per member of every parameter,
-    so that `reset_member` can give one member (in all parameters or some) a fresh Adam's state. A step is one call
-    of torch's fused Adam (its public functional form) over every member's slice of every parameter and gradient:
-    views made once, as the gradients are kept (zero_grad zeroes them) and a load copies into the state."""
+    """torch.optim.Adam over parameters whose dim 0 is the member, with a step count per member of every parameter, so
+    that `reset_member` can give one member (in all parameters or some) a fresh Adam's state. A step is one call of
+    torch's fused Adam (public functional form) over all members' slices: views made once, the gradients kept."""
 
     def __init__(self, params, lr, betas=(0.9, 0.999), eps=1e-8):
         self.params, self.lr, self.betas, self.eps = list(params), lr, betas, eps
@@ -280,6 +275,7 @@ def make_optimizers(ens, lr, lambda_lr):
 class ReplayBuffer:
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.split = [obs_dim, act_dim, 1, 1, obs_dim, 1]
+        check_memory(capacity * sum(self.split) * 4, device)  # float32 rows, before they are allocated
         self.data = torch.zeros(capacity, sum(self.split), device=device)
         self.capacity, self.size, self.pos = capacity, 0, 0
 
@@ -579,12 +575,11 @@ def main(argv=None):
             every = args.checkpoint_interval
             if (terminated or truncated) and (log.signal or every and t // every > loop.checkpointed_at // every):
                 loop.checkpointed_at = t
-                save_checkpoint(checkpoint, ens, optimizers, rb, loop, args.checkpoint_buffer == "yes")
+                save_checkpoint(checkpoint, ens, optimizers, rb, loop)
                 if log.signal and t < args.total_timesteps:
                     log.stop(loop)
-            if t == args.total_timesteps and args.save_model:  # written, then renamed: never a half-written model.pt
-                torch.save({"ensemble": ens.state_dict(), "config": vars(args)}, model + ".tmp")
-                os.replace(model + ".tmp", model)
+            if t == args.total_timesteps:  # the final weights, for use elsewhere (the checkpoint holds the run)
+                save_atomic(model, {"ensemble": ens.state_dict(), "config": vars(args)})
             reset_due(ens, optimizers, loop, args.reset_interval, rr, log)
             log.bar.update(1)
     except KeyboardInterrupt:
@@ -687,19 +682,15 @@ def episode_seed(*keys):  # from (run seed, 0 training / 1 evaluation, index...)
     return int(np.random.SeedSequence(keys).generate_state(1)[0])
 
 
-def save_checkpoint(path, ens, optimizers, rb, loop, with_buffer):
+def save_checkpoint(path, ens, optimizers, rb, loop):
     """The whole run state, written to a temporary file and renamed: the previous one stays whole until this is."""
     state = {"script": "rde_wcsac", "num_members": ens.num_members, "ensemble": ens.state_dict(),
              "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()}, "loop": vars(loop),
              "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
                      "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
              # a copy of the filled rows: a slice would be saved with the whole capacity behind it
-             "buffer": {"data": rb.data[:rb.size].to("cpu", copy=True), "pos": rb.pos} if with_buffer else None}
-    with open(path + ".tmp", "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)
+             "buffer": {"data": rb.data[:rb.size].to("cpu", copy=True), "pos": rb.pos}}
+    save_atomic(path, state)
 
 
 def load_checkpoint(path, ens, optimizers, rb, fresh):
@@ -711,9 +702,8 @@ def load_checkpoint(path, ens, optimizers, rb, fresh):
         ens.load_state_dict(state["ensemble"])
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
-        if state["buffer"] is not None:
-            n = len(state["buffer"]["data"])
-            rb.data[:n], rb.size, rb.pos = state["buffer"]["data"], n, state["buffer"]["pos"]
+        n = len(state["buffer"]["data"])
+        rb.data[:n], rb.size, rb.pos = state["buffer"]["data"], n, state["buffer"]["pos"]
     except (RuntimeError, KeyError, ValueError) as e:
         usage_error(f"{path} does not fit the run's config ({str(e).splitlines()[0]})")
     random.setstate(state["rng"]["python"])
@@ -726,8 +716,7 @@ def load_checkpoint(path, ens, optimizers, rb, fresh):
 
 
 # ----------------------------------------------------------------------------- the same in every script
-def resumed(p, args, script, parse_args):
-    """--resume RUN_DIR: config.json's argv parsed again (today's --cuda, --progress-bar), or one line refusing it."""
+def resumed(p, args, script, parse_args):  # --resume: config.json's argv parsed again (today's --cuda, --progress-bar)
     defaults, fail = vars(p.parse_args([])), lambda why: p.error(f"--resume {args.resume}: {why}")
     today = [k for k, v in vars(args).items() if v != defaults[k] and k not in ("resume", "cuda", "progress_bar")]
     if today:
@@ -736,11 +725,10 @@ def resumed(p, args, script, parse_args):
         config = json.loads(open(os.path.join(args.resume, "config.json")).read())
     except (OSError, ValueError) as e:
         fail(f"cannot read its config.json ({type(e).__name__})")
-    if not isinstance(config, dict) or config.get("script") != script:
-        fail(f"not a run of {script}.py")
-    if not isinstance(config.get("argv"), list) or not all(isinstance(a, str) for a in config["argv"]):
-        fail(f"its config.json holds no command line (an older {script}.py's run)")
-    run = vars(parse_args(config["argv"]))
+    argv = config.get("argv") if isinstance(config, dict) and config.get("script") == script else None
+    if not isinstance(argv, list) or not all(isinstance(a, str) for a in argv):
+        fail(f"its config.json holds no {script}.py command line (a run of another script or of an older version)")
+    run = vars(parse_args(argv))
     changed = [f"{k} {run.get(k, 'unknown')!r} (config.json: {config.get(k, 'unknown')!r})" for k in
                sorted({*config, *run} - {"device", "cuda", "progress_bar"}) if run.get(k, "?") != config.get(k, "?")]
     if changed:
@@ -748,24 +736,29 @@ def resumed(p, args, script, parse_args):
     return argparse.Namespace(**{**run, "resume": args.resume, "cuda": args.cuda, "progress_bar": args.progress_bar})
 
 
-RUN_FILES = ["config.json", "progress.csv", "evals.csv", "resets.csv", "checkpoint.pt", "model.pt"]
-
-
-def read_checkpoint(path, script, num_members):
-    """A checkpoint of this script and ensemble size, or one line saying why not (exit 2)."""
+def read_checkpoint(path, script, num_members):  # a checkpoint of this script and ensemble size, or one line
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)  # our own file; RNG states stay on CPU
-    except FileNotFoundError:
-        usage_error(f"{os.path.dirname(path)} has no checkpoint: one is written every --checkpoint-interval steps")
-    except Exception as e:
-        usage_error(f"cannot read {path}: truncated or corrupt ({type(e).__name__})")
+    except Exception as e:  # missing (one is written every --checkpoint-interval steps), cut short or corrupt
+        usage_error(f"cannot read {path} ({'missing' if isinstance(e, FileNotFoundError) else 'truncated or corrupt'})")
     if not isinstance(state, dict) or state.get("script") != script or state["num_members"] != num_members:
         usage_error(f"{path} was not written by {script}.py with --num-members {num_members}")
     return state
 
 
-def claim_run_dir(args, device):
-    """The run folder, locked till the process ends; another run's logs in it are refused unless --overwrite."""
+def save_atomic(path, state):  # torch.save, renamed once whole: the file before stays whole; a full disk: one line
+    try:
+        with open(path + ".tmp", "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(path + ".tmp", path)
+    except OSError as e:
+        os.path.exists(path + ".tmp") and os.remove(path + ".tmp")
+        usage_error(f"cannot write {path} ({e.strerror or e}); the one before it, if any, is whole")
+
+
+def claim_run_dir(args, device):  # the run folder, locked till the process ends; another run's logs in it: refused
     run_dir = args.resume or args.log_dir or os.path.join(
         "runs", f"{args.env.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -776,12 +769,12 @@ def claim_run_dir(args, device):
         usage_error(f"{run_dir} is in use by another run that is still going")
     except OSError as e:
         usage_error(f"cannot use {run_dir} as a run folder ({e.strerror})")
-    found = [] if args.resume else sorted(f for f in os.listdir(run_dir) if f in RUN_FILES or f.startswith("events."))
-    if found and not args.overwrite:
-        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}); pass another --log-dir, --resume "
-                    f"{run_dir} to continue that run, or --overwrite to replace it")
-    for f in found:
-        os.remove(os.path.join(run_dir, f))
+    if not os.access(run_dir, os.W_OK | os.X_OK):  # before anything is written into it
+        usage_error(f"cannot use {run_dir} as a run folder (it is read-only)")
+    found = [] if args.resume else sorted(set(os.listdir(run_dir)) & {"config.json", "progress.csv", "evals.csv",
+                                                                       "resets.csv", "checkpoint.pt", "model.pt"})
+    if found:
+        usage_error(f"{run_dir} holds another run's logs ({', '.join(found)}): another --log-dir, or --resume it")
     if not args.resume:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump({**vars(args), "device": str(device)}, f, indent=2)
@@ -789,13 +782,9 @@ def claim_run_dir(args, device):
 
 
 class RunLog:
-    """The CSVs (a row flushed as written; on --resume cut to the checkpoint's bytes), TensorBoard, the bar, signals."""
+    """The CSVs (a row flushed as written; on --resume cut to the checkpoint's bytes), the bar, the signals."""
 
     def __init__(self, args, device, loop, fields, stats, title):
-        try:
-            tb = args.tensorboard and __import__("torch.utils.tensorboard", fromlist=["SummaryWriter"]).SummaryWriter
-        except ImportError:
-            usage_error("--tensorboard needs the tensorboard package: pip install tensorboard")
         self.stats, (self.run_dir, self.lock) = stats, claim_run_dir(args, device)
         paths = {name: os.path.join(self.run_dir, name + ".csv") for name in fields}
         for name, path in paths.items() if args.resume else []:  # every log is checked before any is cut
@@ -807,7 +796,6 @@ class RunLog:
         self.writers = {name: csv.DictWriter(f, fields[name], lineterminator="\n") for name, f in self.files.items()}
         for name, f in self.files.items():  # on --resume the rows written after the checkpoint go
             f.truncate(loop.log_bytes[name]) if args.resume else self.write(loop, name, None)
-        self.tb = tb and tb(self.run_dir, purge_step=loop.global_step + 1 if args.resume else None)
         print(f"{title}; {'resuming at step %d in' % loop.global_step if args.resume else 'logging to'} {self.run_dir}",
               file=sys.stderr, flush=True)  # on its own line, before the bar
         self.bar = tqdm(total=args.total_timesteps, initial=loop.global_step, disable=not args.progress_bar,
@@ -825,14 +813,10 @@ class RunLog:
         self.signal = self.signal or signum
 
     def write(self, loop, name, row, line=None):
-        """A row of log `name` (None: its header), its numbers to TensorBoard, and `line` printed above the bar."""
+        """A row of log `name` (None: its header), flushed, and `line` printed above the bar."""
         self.writers[name].writerow(row) if row else self.writers[name].writeheader()
         self.files[name].flush()
         loop.log_bytes[name] = self.files[name].tell()
-        for key, value in row.items() if row and self.tb and name != "resets" else []:
-            if key not in ("global_step", "grad_step") and isinstance(value, (int, float)):
-                group = "eval" if name == "evals" else "losses" if key in self.stats else "charts"
-                self.tb.add_scalar(f"{group}/{key}", value, loop.global_step)
         if line:
             self.bar.write(f"step {loop.global_step}: {line}")
 
@@ -873,8 +857,16 @@ class RunLog:
         for s, handler in self.prior.items():
             signal.signal(s, handler)
         os.close(self.lock)
-        for f in [self.bar, *self.files.values(), *([self.tb] if self.tb else [])]:
+        for f in [self.bar, *self.files.values()]:
             f.close()
+
+
+def check_memory(nbytes, device, meminfo="/proc/meminfo"):  # a buffer more than the memory free: refused, one line
+    lines = open(meminfo).readlines() if os.path.exists(meminfo) else []  # none where not Linux: not checked
+    free = next((int(line.split()[1]) * 1024 for line in lines if line.startswith("MemAvailable:")), math.inf)
+    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else free
+    if nbytes > free:
+        usage_error(f"the replay buffer needs {nbytes / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB free")
 
 
 CORES = torch.get_num_threads()  # torch's own count, one per core, read at import: the most a run takes
@@ -882,8 +874,7 @@ CORES = torch.get_num_threads()  # torch's own count, one per core, read at impo
 
 def fit_threads(seen=None):
     """torch's threads: the cores other processes left free since the look `seen` (/proc/stat; docs/speed.md)."""
-    with open("/proc/stat") as f:
-        ticks = [int(v) for v in f.readline().split()[1:]]  # all cores: user nice system idle iowait ...
+    ticks = [int(v) for v in open("/proc/stat").readline().split()[1:]]  # all cores: user nice system idle iowait ...
     now, hz = (sum(ticks), ticks[3] + ticks[4], sum(os.times()[:2])), os.sysconf("SC_CLK_TCK")
     total, idle, own = (a - b for a, b in zip(now, seen or now))
     wall = total / hz / (os.cpu_count() or 1)  # seconds since the last look

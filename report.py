@@ -69,6 +69,9 @@ def parse_args(argv=None):
     p.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
                    help="write PNG figures (needs matplotlib: pip install -r requirements-report.txt)")
     p.add_argument("--dpi", type=int, default=150, help="resolution of the PNG figures")
+    p.add_argument("--tensorboard", metavar="DIR", default=None,
+                   help="also write every run's CSV columns as TensorBoard scalars, one folder per run under DIR "
+                        "(pip install tensorboard; the scripts themselves write CSVs only)")
     args = p.parse_args(argv)
     for name in ["last_evals", "reps", "bins", "dpi"]:
         if getattr(args, name) < 1:
@@ -825,6 +828,8 @@ def remove_older_report(out):
 def report(args):
     runs = load_runs(args)
     plt = import_pyplot() if args.figures else None
+    if args.tensorboard:
+        write_tensorboard(runs, args.tensorboard)
     table = read_random_scores(args.random_scores) if args.random_scores else None
     os.makedirs(args.out, exist_ok=True)  # from here on an OSError is one of writing (main)
     remove_older_report(args.out)
@@ -838,6 +843,41 @@ def report(args):
         page += figure_sections(runs, plt, args)
     write_text(os.path.join(args.out, "report.md"), "\n".join(page))
     return args.out
+
+
+LOSS_COLUMNS = {"qf_value", "q_value", "cvar"}  # the update's statistics beside its *_loss columns (STATS)
+
+
+def tensorboard_tag(log, column):
+    """CleanRL's names: eval/<column> for evals.csv; losses/<column> for the update's; charts/<column> else."""
+    if log == "evals":
+        return f"eval/{column}"
+    return f"losses/{column}" if column.endswith("_loss") or column in LOSS_COLUMNS else f"charts/{column}"
+
+
+def write_tensorboard(runs, out):
+    """Each run's progress.csv and evals.csv as scalars at their global_step, in out/<run folder> (below the folders
+    the runs share); an event file of an earlier export there is replaced, so an export can be run again."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ReportError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+    dirs = [os.path.abspath(r["dir"]) for r in runs]
+    common = os.path.commonpath(dirs) if len(dirs) > 1 else os.path.dirname(dirs[0])
+    for run, run_dir in zip(runs, dirs):
+        folder = os.path.join(out, os.path.relpath(run_dir, common))
+        os.makedirs(folder, exist_ok=True)
+        for name in os.listdir(folder):
+            if name.startswith("events.out.tfevents."):
+                os.remove(os.path.join(folder, name))
+        writer = SummaryWriter(folder)
+        for log, table in [("progress", run["progress"]), ("evals", run["evals"])]:
+            steps = table.get("global_step", [])
+            for column, values in table.items():
+                for step, value in zip(steps, values) if column not in ("global_step", "grad_step") else []:
+                    if np.isfinite(value):
+                        writer.add_scalar(tensorboard_tag(log, column), float(value), int(step))
+        writer.close()
 
 
 def write_runs_csv(runs, args):

@@ -1,5 +1,6 @@
 """Checkpoints and --resume: a run killed after a checkpoint and resumed writes the same logs as an
 uninterrupted run; checkpoints are atomic; bad checkpoints exit with one line; runs are deterministic."""
+import errno
 import hashlib
 import json
 import os
@@ -123,8 +124,8 @@ def test_resume_refuses_what_it_cannot_honour_in_one_line_and_leaves_the_folder_
             (config, ["--total-timesteps", "9000"], "a run goes on with its own settings: leave out --total-timesteps"),
             ({**config, "gamma": 0.98}, [], "its command line now gives gamma 0.99 (config.json: 0.98)"),
             ({**config, "total_timesteps": 5000}, [], f"total_timesteps {TOTAL} (config.json: 5000)"),
-            ({k: v for k, v in config.items() if k != "argv"}, [], "its config.json holds no command line"),
-            ({**config, "argv": ["--seed", 3]}, [], "its config.json holds no command line")]:
+            ({k: v for k, v in config.items() if k != "argv"}, [], f"its config.json holds no {script}.py command line"),
+            ({**config, "argv": ["--seed", 3]}, [], f"its config.json holds no {script}.py command line")]:
         json.dump(damaged, open(path, "w"))
         before = folder_digest(run_dir)
         r = run_cli(script, "--resume", run_dir, *today)
@@ -211,17 +212,96 @@ def test_resume_of_a_finished_run_says_it_is_complete_and_changes_nothing(refere
     assert folder_digest(run_dir) == before
 
 
-def test_resume_without_the_buffer_runs_on(reference, tmp_path):
-    script, _ = reference
-    run_dir = str(tmp_path / "nobuffer")
-    load(script).main(TINY[script] + ["--total-timesteps", "900", "--log-dir", run_dir, "--checkpoint-buffer", "no"])
-    state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    assert state["buffer"] is None
-    rows_before = len(read_csv(os.path.join(run_dir, "progress.csv")))
-    unfinished(run_dir)  # resuming rewinds to the checkpoint and runs the rest again
-    load(script).main(["--resume", run_dir, "--no-progress-bar"])
-    assert len(read_csv(os.path.join(run_dir, "progress.csv"))) == rows_before
-    assert int(read_csv(os.path.join(run_dir, "evals.csv"))[-1]["global_step"]) == 900
+def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_one_before_stays_whole(reference, tmp_path,
+                                                                                     monkeypatch):
+    """ENOSPC while the second checkpoint is written: one line naming the file, exit 2, no partial .tmp left beside
+    it; the first checkpoint still loads and the run resumes from it to the uninterrupted run's logs."""
+    script, ref_dir = reference
+    R = load(script)
+    run_dir = str(tmp_path / "full")
+    real_save, calls = torch.save, []
+
+    def the_disk_fills_on_the_second(obj, f, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            return real_save(obj, f, *args, **kwargs)
+        f.write(b"\x80\x02part of a checkpoint")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(R.torch, "save", the_disk_fills_on_the_second)
+    with pytest.raises(SystemExit) as stop:
+        R.main(TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", run_dir])
+    monkeypatch.undo()
+    assert stop.value.code == 2 and len(calls) == 2
+    assert sorted(f for f in os.listdir(run_dir) if f.endswith((".pt", ".tmp"))) == ["checkpoint.pt"]
+    R.main(["--resume", run_dir, "--no-progress-bar"])
+    assert logs(run_dir) == logs(ref_dir)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_full_disk_is_one_line_on_the_command_line_too(script, tmp_path):
+    """The same through the CLI, with the disk made full for model.pt (sitecustomize patches torch.save): stderr is
+    one line, exit 2, no traceback."""
+    run_dir = str(tmp_path / "run")
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(
+        "import errno, os, torch\n"
+        "real = torch.save\n"
+        "def save(obj, f, *a, **k):\n"
+        "    if getattr(f, 'name', '').endswith('model.pt.tmp'):\n"
+        "        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))\n"
+        "    return real(obj, f, *a, **k)\n"
+        "torch.save = save\n")
+    env = {**os.environ, "PYTHONPATH": str(hook)}
+    r = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--total-timesteps", "300",
+                        "--log-dir", run_dir], capture_output=True, text=True, env=env, timeout=600)
+    lines = r.stderr.strip().splitlines()
+    model = os.path.join(run_dir, "model.pt")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert lines[-1] == f"{script}.py: error: cannot write {model} (No space left on device); the one before it, if " \
+                        f"any, is whole"
+    assert not os.path.exists(model) and not os.path.exists(model + ".tmp")
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_read_only_run_folder_is_one_line_before_anything_is_written(script, tmp_path, monkeypatch):
+    """A new run and a --resume into a folder this user cannot write: one line, exit 2, the folder as it was. Root
+    writes anywhere, so the check (os.access) is made to say no; a non-root user also meets the real thing."""
+    R = load(script)
+    done = str(tmp_path / "done")
+    R.main(TINY[script] + ["--total-timesteps", "500", "--log-dir", done])
+    unfinished(done)
+    fresh = str(tmp_path / "fresh")
+    os.mkdir(fresh)
+    real_access = os.access
+    for flags, run_dir in [(TINY[script] + ["--log-dir", fresh], fresh), (["--resume", done], done)]:
+        before = folder_digest(run_dir)
+        monkeypatch.setattr(R.os, "access", lambda path, mode: path != run_dir and real_access(path, mode))
+        with pytest.raises(SystemExit) as stop:
+            R.main(flags)
+        monkeypatch.undo()
+        assert stop.value.code == 2 and folder_digest(run_dir) == before
+    if os.geteuid() != 0:
+        os.chmod(fresh, 0o555)
+        r = run_cli(script, *TINY[script], "--log-dir", fresh)
+        assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+            f"{script}.py: error: cannot use {fresh} as a run folder (it is read-only)"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_read_only_message_is_one_line_on_the_command_line(script, tmp_path):
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    run_dir = str(tmp_path / "ro")
+    os.mkdir(run_dir)
+    (hook / "sitecustomize.py").write_text(
+        f"import os\nreal = os.access\nos.access = lambda p, m, **k: p != {run_dir!r} and real(p, m, **k)\n")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--log-dir", run_dir],
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(hook)}, timeout=600)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"{script}.py: error: cannot use {run_dir} as a run folder (it is read-only)"], r.stderr
+    assert os.listdir(run_dir) == []
 
 
 def test_an_interrupted_checkpoint_write_leaves_the_previous_one_usable(reference, tmp_path, monkeypatch):
@@ -254,7 +334,7 @@ def test_an_interrupted_checkpoint_write_leaves_the_previous_one_usable(referenc
     ("truncate", "truncated or corrupt"),
     ("other_script", "was not written by"),
     ("other_n", "members"),
-    ("missing", "no checkpoint"),
+    ("missing", "checkpoint.pt (missing)"),
     ("older_loop", "was written by another version of"),
 ])
 def test_bad_checkpoints_exit_with_one_line_and_leave_the_folder_as_it_was(reference, tmp_path, damage, message):
@@ -307,13 +387,13 @@ def wait_for(path, proc, seconds=240):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_one_writer_per_run_folder_and_a_dead_runs_lock_is_free(script, tmp_path):
-    """Two runs into one --log-dir: while the first runs, a second is refused in one line (with --overwrite too,
-    and a --resume of the first) and writes nothing; once the first is killed (-9: no clean-up of its own), its
-    lock is gone with it and the folder can be used again."""
+    """Two runs into one --log-dir: while the first runs, a second is refused in one line (a new run, and a --resume
+    of the first) and writes nothing; once the first is killed (-9: no clean-up of its own), its lock is gone with
+    it: a new run is then refused for the logs the folder holds, not for a lock."""
     run_dir = str(tmp_path / "race")
     first = start(script, *TINY[script], "--total-timesteps", 100_000, "--log-dir", run_dir)
     wait_for(os.path.join(run_dir, "checkpoint.pt"), first)
-    for flags in (TINY[script] + ["--overwrite", "--seed", "2", "--log-dir", run_dir], ["--resume", run_dir]):
+    for flags in (TINY[script] + ["--seed", "2", "--log-dir", run_dir], ["--resume", run_dir]):
         r = run_cli(script, *flags)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and f"{run_dir} is in use by another run" in lines[0], r.stderr
@@ -321,9 +401,9 @@ def test_one_writer_per_run_folder_and_a_dead_runs_lock_is_free(script, tmp_path
     first.send_signal(signal.SIGKILL)
     assert first.wait() == -signal.SIGKILL
     assert json.load(open(os.path.join(run_dir, "config.json")))["seed"] == 1  # the refused run wrote nothing
-    r = run_cli(script, *TINY[script], "--total-timesteps", 300, "--overwrite", "--seed", 2, "--log-dir", run_dir)
-    assert r.returncode == 0, r.stderr
-    assert json.load(open(os.path.join(run_dir, "config.json")))["seed"] == 2
+    r = run_cli(script, *TINY[script], "--total-timesteps", 300, "--seed", 2, "--log-dir", run_dir)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and f"{run_dir} holds another run's logs" in lines[0], r.stderr
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -355,10 +435,10 @@ def test_resume_refuses_a_config_json_of_wrong_values_or_missing_a_runs_key_in_o
     for damaged, message in [({**config, "seed": "one"}, "seed 1 (config.json: 'one')"),
                              ({**config, "batch_size": [32]}, "batch_size 32 (config.json: [32])"),
                              ({**config, "env": [config["env"]]}, f"env '{config['env']}' (config.json: ['"),
-                             ({**config, "tensorboard": "no"}, "tensorboard False (config.json: 'no')"),
+                             ({**config, "progress_bar": "no", "threads": "2"}, "threads 0 (config.json: '2')"),
                              ({k: v for k, v in config.items() if k != "seed"}, "seed 1 (config.json: 'unknown')"),
-                             ({**config, "script": "rde_other"}, "not a run of"),
-                             ([config], "not a run of")]:
+                             ({**config, "script": "rde_other"}, f"holds no {script}.py command line"),
+                             ([config], f"holds no {script}.py command line")]:
         json.dump(damaged, open(path, "w"))
         before = folder_digest(run_dir)
         r = run_cli(script, "--resume", run_dir)

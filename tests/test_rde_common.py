@@ -252,11 +252,6 @@ def test_the_shared_pieces_are_the_same_in_every_script(name):
     assert len(set(sources.values())) == 1, f"{name} differs between {', '.join(SCRIPTS)}"
 
 
-def test_the_files_a_run_owns_are_the_same_in_every_script():
-    """claim_run_dir (the same in every script) refuses a folder holding any of RUN_FILES: one list for all."""
-    assert len({tuple(load(script).RUN_FILES) for script in SCRIPTS}) == 1
-
-
 # ----------------------------------------------------------------------------- threads
 def test_threads_fit_the_cores_other_processes_leave_free(R, monkeypatch):
     """fit_threads reads /proc/stat's busy ticks less this process's own CPU time: a run starts on one thread; then,

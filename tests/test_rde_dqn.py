@@ -3,8 +3,6 @@ buffer of single frames, the Atari and MiniGrid pipelines, end-to-end runs and b
 import json
 import math
 import os
-import sys
-import types
 
 import gymnasium as gym
 import numpy as np
@@ -618,32 +616,6 @@ def test_dqn_sr_dqn_and_rde_dqn_flag_settings_run(tmp_run, flags, method, member
     assert all(int(r["grad_step"]) == int(max(0, int(r["global_step"]) - 200) * rr) for r in progress)
     assert int(progress[-1]["global_step"]) > 400
     assert len(read_csv(os.path.join(tmp_run, "evals.csv"))) == 1
-
-
-def test_tensorboard_gets_every_column_under_its_rule_name(tmp_run, monkeypatch):
-    """RunLog's tags: charts/<column>, losses/<update stat>, eval/<column>, with the CSV rows' values and steps."""
-    scalars = []
-
-    class SummaryWriter:  # a stand-in for tensorboard's, which requirements.txt does not install
-        def __init__(self, log_dir, purge_step=None):
-            pass
-
-        def add_scalar(self, tag, value, step):
-            scalars.append((tag, float(value), step))
-
-        def close(self):
-            pass
-    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=SummaryWriter))
-    R.main(TINY + ["--env", "CartPole-v1", "--total-timesteps", "500", "--eval-interval", "500", "--tensorboard",
-                   "--log-dir", tmp_run])
-    progress = [r for r in read_csv(os.path.join(tmp_run, "progress.csv")) if r["q_loss"] != ""]
-    assert progress
-    for column, tag in [("episodic_return", "charts/episodic_return"), ("epsilon", "charts/epsilon"),
-                        ("q_loss", "losses/q_loss"), ("q_value", "losses/q_value")]:
-        logged = [(v, step) for t, v, step in scalars if t == tag]
-        assert [x for x in logged if x[1] > 200] == [(float(r[column]), int(r["global_step"])) for r in progress], tag
-    (evaluation,) = read_csv(os.path.join(tmp_run, "evals.csv"))
-    assert [(v, step) for t, v, step in scalars if t == "eval/return_mean"] == [(float(evaluation["return_mean"]), 500)]
 
 
 def test_runs_with_the_same_seed_write_the_same_logs(tmp_path):

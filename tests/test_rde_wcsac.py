@@ -5,7 +5,6 @@ import json
 import math
 import os
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -495,7 +494,7 @@ def random_phase_cost(env_id, seed, steps):
 def test_rde_run_updates_resets_and_logs_costs(tmp_run):
     # N=2, RR=1, T_reset=800: resets every 400 env steps, members 0, 1, 0; Pendulum episodes are 200 steps.
     R.main(TINY + ["--total-timesteps", "1200", "--reset-interval", "800", "--eval-interval", "600",
-                   "--save-model", "--log-dir", tmp_run])
+                   "--log-dir", tmp_run])
     resets = read_csv(os.path.join(tmp_run, "resets.csv"))
     assert [(int(r["global_step"]), int(r["grad_step"]), int(r["member"])) for r in resets] == \
         [(400, 200, 0), (800, 600, 1), (1200, 1000, 0)]
@@ -558,46 +557,14 @@ def test_wcsac_sr_wcsac_and_rde_wcsac_flag_settings_run(tmp_run, flags, method, 
     assert len(read_csv(os.path.join(tmp_run, "evals.csv"))) == 1
 
 
-def test_tensorboard_gets_the_costs_and_a_resume_purges_its_later_events(tmp_run, monkeypatch):
-    scalars, purge_steps = [], []
-
-    class SummaryWriter:  # a stand-in for tensorboard's, which requirements.txt does not install
-        def __init__(self, log_dir, purge_step=None):
-            purge_steps.append(purge_step)
-
-        def add_scalar(self, tag, value, step):
-            scalars.append((tag, float(value), step))
-
-        def close(self):
-            pass
-    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=SummaryWriter))
+def test_progress_logs_each_episodes_cost_and_their_running_sum(tmp_run):
     R.main(TINY + ["--learning-starts", "100", "--total-timesteps", "600", "--eval-interval", "600",
-                   "--reset-interval", "600", "--tensorboard", "--checkpoint-interval", "350", "--log-dir", tmp_run])
-    def logged(tag):
-        return [(v, step) for t, v, step in scalars if t == tag]
-    assert {"charts/episodic_cost", "charts/cumulative_cost", "losses/qc_loss", "losses/cvar", "charts/lambda_0",
-            "charts/lambda_1", "eval/cost_mean", "eval/return_mean"} <= {tag for tag, _, _ in scalars}
+                   "--reset-interval", "600", "--log-dir", tmp_run])
     progress = read_csv(os.path.join(tmp_run, "progress.csv"))
     assert [int(r["global_step"]) for r in progress] == [200, 400, 600]
     costs = [float(r["episodic_cost"]) for r in progress]
-    assert float(progress[-1]["cumulative_cost"]) == sum(costs)
-    assert logged("charts/episodic_cost") == list(zip(costs, [200, 400, 600]))
-    assert logged("charts/cumulative_cost") == list(zip(np.cumsum(costs).tolist(), [200, 400, 600]))
-    for column, tag in [("lambda_0", "charts/lambda_0"), ("lambda_1", "charts/lambda_1"), ("qc_loss", "losses/qc_loss"),
-                        ("cvar", "losses/cvar")]:  # the rows' values (the CSV's text is what float() gave back)
-        assert logged(tag) == [(float(r[column]), int(r["global_step"])) for r in progress], tag
-    (evaluation,) = read_csv(os.path.join(tmp_run, "evals.csv"))
-    assert logged("eval/cost_mean") == [(float(evaluation["cost_mean"]), 600)]
-    assert logged("eval/return_mean") == [(float(evaluation["return_mean"]), 600)]
-    # a resume from the checkpoint at step 400 drops TensorBoard's later events and writes them again
-    before = list(scalars)
-    scalars.clear()
-    unfinished(tmp_run)
-    R.main(["--resume", tmp_run, "--no-progress-bar"])
-    assert purge_steps == [None, 401] and min(step for _, _, step in scalars) == 600
-    assert [int(r["global_step"]) for r in read_csv(os.path.join(tmp_run, "progress.csv"))] == [200, 400, 600]
-    again = [(tag, v, step) for tag, v, step in before if step > 400 and tag != "charts/SPS"]
-    assert [(tag, v, step) for tag, v, step in scalars if tag != "charts/SPS"] == again  # the same events again
+    assert [float(r["cumulative_cost"]) for r in progress] == np.cumsum(costs).tolist() and sum(costs) > 0
+    assert all(r["lambda_0"] != "" and r["lambda_1"] != "" and r["cvar"] != "" for r in progress[1:])
 
 
 def test_a_mujoco_speed_limit_task_runs_with_the_per_step_budget_of_1000_step_episodes(tmp_run, tmp_path,
@@ -840,7 +807,7 @@ __import__("gymnasium").register("RDETestCostly-v0", entry_point=Costly, max_epi
 def test_evaluations_log_the_discounted_cost_met_beside_the_critics_q_c_and_cvar_there(tmp_run):
     R.main(["--env", "RDETestCostly-v0", "--hidden-size", "8", "--batch-size", "8", "--learning-starts", "20",
             "--total-timesteps", "60", "--eval-interval", "30", "--eval-episodes", "2", "--num-members", "1",
-            "--reset-interval", "0", "--save-model", "--no-progress-bar", "--log-dir", tmp_run])
+            "--reset-interval", "0", "--no-progress-bar", "--log-dir", tmp_run])
     rows = read_csv(os.path.join(tmp_run, "evals.csv"))
     assert [int(r["global_step"]) for r in rows] == [30, 60]
     for r in rows:

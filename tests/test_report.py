@@ -357,6 +357,50 @@ def test_figures_without_matplotlib_is_a_one_line_error(hand_made, tmp_path, mon
         "(or --no-figures for the tables alone)")
 
 
+def test_tensorboard_export_writes_every_runs_columns_under_cleanrls_names(hand_made, tmp_path, monkeypatch):
+    """--tensorboard DIR: one folder per run (below the folders the runs share), each progress.csv and evals.csv
+    value at its global_step under eval/, losses/ or charts/; empty cells are skipped; a second export replaces the
+    first's events. A stand-in SummaryWriter: requirements.txt does not install tensorboard."""
+    import types
+    written = {}
+
+    class SummaryWriter:
+        def __init__(self, log_dir):
+            self.dir = log_dir
+            open(os.path.join(log_dir, f"events.out.tfevents.{len(written)}"), "w").close()
+            written[log_dir] = []
+
+        def add_scalar(self, tag, value, step):
+            written[self.dir].append((tag, value, step))
+
+        def close(self):
+            pass
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=SummaryWriter))
+    tb = str(tmp_path / "tb")
+    for _ in range(2):
+        REP.main([str(hand_made), "--out", str(tmp_path / "out"), "--no-figures", "--tensorboard", tb])
+    rde = os.path.join(tb, "task-a", "rde", "s1")
+    assert len([f for f in os.listdir(rde) if f.startswith("events.")]) == 1  # the first export's file replaced
+    assert written[rde] == [("charts/episodic_return", 0.0, 100), ("charts/episodic_return", 5.0, 500),
+                            ("charts/episodic_return", 5.0, 1000), ("charts/p_select_0", 0.5, 500),
+                            ("charts/p_select_0", 0.9, 1000), ("charts/p_select_1", 0.5, 500),
+                            ("charts/p_select_1", 0.1, 1000)] + [
+        ("eval/return_mean", v, step) for step, v in [(200, 0.0), (400, 80.0), (600, 20.0), (800, 60.0), (1000, 150.0)]
+    ] + [("eval/return_std", 0.0, step) for step in (200, 400, 600, 800, 1000)]
+    assert len(written) == 12 and all(d.startswith(tb) for d in written)  # every run of hand_made
+    assert REP.tensorboard_tag("progress", "qc_loss") == "losses/qc_loss" and \
+        REP.tensorboard_tag("progress", "cvar") == "losses/cvar" and REP.tensorboard_tag("evals", "cost_mean") == \
+        "eval/cost_mean" and REP.tensorboard_tag("progress", "lambda_0") == "charts/lambda_0"
+
+
+def test_tensorboard_export_without_the_package_is_a_one_line_error(hand_made, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)
+    with pytest.raises(SystemExit) as e:
+        REP.main([str(hand_made), "--out", str(tmp_path / "out"), "--no-figures", "--tensorboard", str(tmp_path)])
+    assert e.value.code == 2 and capsys.readouterr().err.strip().splitlines() == [
+        "report.py: error: --tensorboard needs the tensorboard package: pip install tensorboard"]
+
+
 def test_a_run_whose_last_row_was_cut_mid_write_is_left_out_and_named(hand_made, tmp_path, capsys):
     """A run stopped while writing a row leaves it in part ("5000,1.2" of "5000,1.25,0.0\r\n"): that half row reads
     as numbers, so the report must tell it by the missing line end, leave the run out and say why, with

@@ -234,7 +234,7 @@ def test_the_saved_model_is_the_agent_last_evaluated_even_with_a_reset_at_the_la
         return evaluate(ens, *args)
     monkeypatch.setattr(R, "evaluate", spy)
     run = str(tmp_path / "run")
-    R.main(tiny(script, "--total-timesteps", 600, "--eval-interval", 600, "--reset-interval", 600, "--save-model",
+    R.main(tiny(script, "--total-timesteps", 600, "--eval-interval", 600, "--reset-interval", 600,
                 "--log-dir", run))
     assert [int(r["global_step"]) for r in logs(run, "resets.csv")] == [300, 600]  # a reset at the last step
     saved = torch.load(os.path.join(run, "model.pt"), weights_only=False)
@@ -314,7 +314,7 @@ def test_a_diverged_run_stops_in_one_line_naming_step_member_and_quantity_and_ke
 
 # ----------------------------------------------------------------------------- the command line
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_a_folder_holding_another_runs_logs_is_refused_unless_overwrite(script, tmp_path):
+def test_a_folder_holding_another_runs_logs_is_refused(script, tmp_path):
     run = str(tmp_path / "run")
     flags = tiny(script, "--total-timesteps", 250, "--eval-interval", 250, "--log-dir", run)
     load(script).main(flags)
@@ -322,10 +322,46 @@ def test_a_folder_holding_another_runs_logs_is_refused_unless_overwrite(script, 
     r = run_cli(script, *flags)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and f"{run} holds another run's logs" in lines[0]
-    assert "--resume" in lines[0] and "--overwrite" in lines[0]
+    assert "--resume" in lines[0] and "--log-dir" in lines[0]
     assert {name: open(os.path.join(run, name), "rb").read() for name in os.listdir(run)} == before
-    load(script).main(flags + ["--overwrite", "--seed", "2"])
-    assert json.load(open(os.path.join(run, "config.json")))["seed"] == 2
+    for name in ["evals.csv", "model.pt"]:  # any one of a run's files is enough to refuse the folder
+        only = tmp_path / name.replace(".", "_")
+        only.mkdir()
+        (only / name).write_bytes(b"the user's")
+        r = run_cli(script, *tiny(script, "--total-timesteps", 250, "--log-dir", only))
+        assert r.returncode == 2 and f"holds another run's logs ({name})" in r.stderr
+        assert os.listdir(only) == [name] and (only / name).read_bytes() == b"the user's"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_buffer_more_than_the_memory_free_is_refused_in_one_line_before_anything_is_written(script, tmp_path):
+    run = str(tmp_path / "run")
+    r = run_cli(script, *tiny(script, "--buffer-size", "1e11", "--total-timesteps", "1e11", "--log-dir", run))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert lines[0].startswith(f"{script}.py: error: the replay buffer needs ") and lines[0].endswith(" GiB free")
+    assert not os.path.exists(run)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_the_memory_check_reads_memavailable_and_each_buffer_asks_for_the_bytes_it_allocates(script, tmp_path,
+                                                                                           monkeypatch, capsys):
+    R, cpu = load(script), torch.device("cpu")
+    meminfo = tmp_path / "meminfo"
+    meminfo.write_text("MemTotal:       24000000 kB\nMemFree:             100 kB\nMemAvailable:       2048 kB\n")
+    R.check_memory(2048 * 1024, cpu, str(meminfo))  # just fits
+    with pytest.raises(SystemExit) as refused:
+        R.check_memory(2048 * 1024 + 1, cpu, str(meminfo))
+    assert refused.value.code == 2 and "more than the 0.0 GiB free" in capsys.readouterr().err
+    R.check_memory(10**15, cpu, str(tmp_path / "no-meminfo"))  # where there is none (not Linux): not checked
+    asked = []
+    monkeypatch.setattr(R, "check_memory", lambda nbytes, device: asked.append(nbytes))
+    if script == "rde_dqn":  # vectors (stack 1, next frames kept) and Atari's single uint8 frames (stack 4)
+        buffers = [R.ReplayBuffer(50, (4,), torch.float32, 1, cpu), R.ReplayBuffer(50, (84, 84), torch.uint8, 4, cpu)]
+    else:
+        buffers = [R.ReplayBuffer(50, 3, 2, cpu)]
+    for rb, nbytes in zip(buffers, asked, strict=True):
+        assert nbytes == sum(t.nbytes for t in vars(rb).values() if torch.is_tensor(t)) > 0
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -341,7 +377,7 @@ def test_a_log_dir_that_cannot_be_a_folder_is_one_line(script, tmp_path):
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_resume_of_a_run_without_a_checkpoint_says_why(script, tmp_path):
     for interval in [1000, 0]:
-        message = "has no checkpoint: one is written every --checkpoint-interval steps"
+        message = f"cannot read {os.path.join(str(tmp_path / str(interval)), 'checkpoint.pt')} (missing)"
         run = str(tmp_path / str(interval))
         load(script).main(tiny(script, "--total-timesteps", 250, "--eval-interval", 250, "--checkpoint-interval",
                                interval, "--log-dir", run))
@@ -385,4 +421,4 @@ def test_importing_runs_nothing(script, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout == "" and r.stderr == "" and os.listdir(tmp_path) == []
     r = run_cli(script, "--help", cwd=tmp_path)
-    assert r.returncode == 0 and "--reset-interval" in r.stdout and "--overwrite" in r.stdout
+    assert r.returncode == 0 and "--reset-interval" in r.stdout and "--resume" in r.stdout
