@@ -16,7 +16,7 @@ ROOT=${ROOT:-runs/primacy}
 OUT=${OUT:-docs/primacy}
 SEEDS=${SEEDS:-1 2 3}
 WORKERS=${WORKERS:-2}
-PARTS=${PARTS:-pilot study measure2}
+PARTS=${PARTS:-pilot study measure2 pilot2 study2}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # one thread per run: WORKERS runs share the cores
 
 # DMC cheetah-run (a paper task, Table 5), 30k env steps, 1000 random steps first, an evaluation of 3 episodes every
@@ -90,6 +90,36 @@ for run in sys.argv[1:]:
     rows = list(csv.DictReader(open(os.path.join(run, "evals.csv"))))
     print(f"{run}: area {sum(float(r['return_mean']) for r in rows) / len(rows):.1f}, last {rows[-1]['return_mean']}")
 PY
+  done
+fi
+# Step 2 measured (2026-12-20, seeds 201-203; step 1's lowest area -662.9): primed by 10000 updates, areas -362.6,
+# -557.0, -421.4 (none below); by 50000, -1361.2, -601.9, -1558.1 (two below: seeds 201 and 203 never recovered within
+# 20k steps, last evaluations -1567 and -1577; seed 202 did, -95). The rule picks 50000.
+# Step 3 (study2), fixed here before any of its runs: SAC unprimed, and SAC, SR+SAC and RDE+SAC primed by 50000
+# updates, seeds 301-308 (used nowhere else), 80k env steps, T_reset 33000, 1000 random steps first, 5 evaluation
+# episodes every 1000 steps. Scores: the final return (the mean of the last 5 evaluations, 76k-80k) and the area (the
+# mean evaluation return over the run), IQM with 95% intervals over the 8 seeds (report.py --normalise raw), and the
+# per-seed table (runs.csv). Seed by seed in chains of one run at a time, so that partial results stay balanced.
+PRIME2=50000
+P3=(--total-timesteps 80000 --learning-starts 1000 --eval-interval 1000 --eval-episodes 5 "${SMALL[@]}")
+SEEDS3=${SEEDS3:-301 302 303 304 305 306 307 308}
+if [[ " $PARTS " == *" study2 "* ]]; then
+  CHAINS=${CHAINS:-2}  # chains of one run at a time (one per core); seed k goes to chain k mod CHAINS
+  chains=(); pids=()
+  j=0; for seed in $SEEDS3; do chains[j % CHAINS]+=" $seed"; j=$((j + 1)); done
+  for ((i = 0; i < CHAINS; i++)); do
+    (for seed in ${chains[i]}; do
+       "$PYTHON" sweep.py --suite dmc --envs Pendulum-v1 --methods X --replay-ratios 1 --seeds "$seed" \
+         --root "$ROOT/2/study/unprimed" --run --workers 1 -- "${P3[@]}" || exit 1
+       "$PYTHON" sweep.py --suite dmc --envs Pendulum-v1 --methods X SR+X RDE+X --replay-ratios 1 --seeds "$seed" \
+         --reset-interval "$RESET2" --root "$ROOT/2/study/primed" --run --workers 1 -- "${P3[@]}" \
+         --prime-updates "$PRIME2" || exit 1
+     done) & pids+=($!)
+  done
+  for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+  for score in final auc; do
+    "$PYTHON" report.py "$ROOT/2/study" --label-by prime_updates --normalise raw --score "$score" --last-evals 5 \
+      --window 11000 --out "$OUT/2/$score" $([ "$score" = auc ] && echo --no-figures) || status=1
   done
 fi
 exit $status
