@@ -860,7 +860,7 @@ class RunLog:
 def check_memory(nbytes, device, meminfo="/proc/meminfo"):  # a buffer more than the memory free: refused, one line
     lines = open(meminfo).readlines() if os.path.exists(meminfo) else []  # none where not Linux: not checked
     free = next((int(line.split()[1]) * 1024 for line in lines if line.startswith("MemAvailable:")), math.inf)
-    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else free
+    free = torch.cuda.mem_get_info(device)[0] if torch.device(device).type == "cuda" else free
     if nbytes > free:
         usage_error(f"the replay buffer needs {nbytes / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB free")
 

@@ -625,10 +625,11 @@ SPEED_LIMIT_TASKS = {  # name: (gymnasium task, speed threshold of Safety-Gymnas
     "PendulumSpeedLimit": ("Pendulum", 4.0, "angular")}  # Pendulum: ours, a quick test task
 
 
-class VelocityCost(gym.Wrapper):
+class VelocityCost(gym.Wrapper, gym.utils.RecordConstructorArgs):  # the second: what check_env recreates it from
     """A speed-limit task's cost: 1.0 in a step faster than the threshold, else 0.0. The speed: forward velocity
     (backwards is free, as in Safety-Gymnasium), Ant's planar speed, Pendulum's |theta_dot| (its obs[2])."""
     def __init__(self, env, threshold, kind):
+        gym.utils.RecordConstructorArgs.__init__(self, threshold=threshold, kind=kind)
         super().__init__(env)
         self.threshold, self.kind = threshold, kind
 
@@ -639,7 +640,7 @@ class VelocityCost(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "cost": float(speed > self.threshold)}
 
 
-class SafetyGymnasiumStep(gym.Wrapper):
+class SafetyGymnasiumStep(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """safety_gymnasium.make's 6-value step (gym.make's checker rejects it) as gymnasium's five, the cost in info."""
     def step(self, action):
         obs, reward, cost, terminated, truncated, info = self.env.step(action)
@@ -864,7 +865,7 @@ class RunLog:
 def check_memory(nbytes, device, meminfo="/proc/meminfo"):  # a buffer more than the memory free: refused, one line
     lines = open(meminfo).readlines() if os.path.exists(meminfo) else []  # none where not Linux: not checked
     free = next((int(line.split()[1]) * 1024 for line in lines if line.startswith("MemAvailable:")), math.inf)
-    free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else free
+    free = torch.cuda.mem_get_info(device)[0] if torch.device(device).type == "cuda" else free
     if nbytes > free:
         usage_error(f"the replay buffer needs {nbytes / 2**30:.1f} GiB, more than the {free / 2**30:.1f} GiB free")
 

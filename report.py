@@ -642,27 +642,41 @@ def plot_curves(plt, path, task, rr, by_method, args):
 
 
 def plot_critic(plt, path, task, rr, by_method, args):
-    """Safe runs: what steers the multiplier. The discounted cost met from the evaluation episodes' first states
-    against the safety critic's Q_c and CVaR there (evals.csv); the critic's CVaR on the training minibatches
-    against the per-step budget d, which the multiplier compares (progress.csv 'cvar'); lambda, the mean over
-    members (progress.csv lambda_k). Mean over seeds; dashed lines at resets."""
-    panels = [("cost-to-go from the first state", "discounted cost"),
-              ("CVaR on the minibatches vs budget d", "discounted cost"), ("lambda (mean over members)", "lambda")]
-    fig, axes = plt.subplots(1, 3, figsize=(13.8, 3.4), squeeze=False)
+    """Safe runs: what steers the multiplier. Above, one panel per method: the discounted cost met from the
+    evaluation episodes' first states against the safety critic's Q_c and CVaR there (evals.csv). Below, all methods
+    together: the critic's CVaR on the training minibatches against the per-step budget d, which the multiplier
+    compares (progress.csv 'cvar'), and lambda, the mean over members (progress.csv lambda_k), with their legend
+    beside them. Means over seeds; dashed lines at resets."""
+    labels = list(by_method)
+    cols = min(3, len(labels))
+    rows = -(-len(labels) // cols)
+    fig = plt.figure(figsize=(4.6 * cols + 2.4, 2.6 * rows + 3.0), layout="constrained")
+    top, bottom = fig.subfigures(2, 1, height_ratios=[2.6 * rows, 3.0])
+    cost = top.subplots(rows, cols, squeeze=False, sharex=True, sharey=True).ravel()
+    cvar, lam = bottom.subplots(1, 2)
     with quiet():  # a step no seed has logged yet is NaN: no line there
-        for label, runs in by_method.items():
-            critic_lines(axes[0], label, runs, colour_of(label, list(by_method)))
+        for ax, (label, runs) in zip(cost, by_method.items()):
+            critic_lines([ax, cvar, lam], label, runs, colour_of(label, labels))
+            ax.set_title(label, fontsize=8)
+    for ax in cost[len(labels):]:
+        ax.remove()
     for budget in sorted({float(r["config"]["cost_budget"]) for rs in by_method.values() for r in rs
                           if r["config"].get("cost_budget") is not None}):
-        axes[0][1].axhline(budget, color="black", lw=1.0, ls="--", label=f"d = {budget:.3g}")
-    for ax, (title, ylabel) in zip(axes[0], panels):
+        cvar.axhline(budget, color="black", lw=1.0, ls="--", label=f"d = {budget:.3g}")
+    top.suptitle(f"{task} (RR {rr_text(rr)}): cost-to-go from the first state, met and as the critic sees it",
+                 fontsize=9)
+    cvar.set_title("the critic's CVaR on the minibatches vs the budget d", fontsize=9)
+    lam.set_title("lambda (mean over members)", fontsize=9)
+    for ax, ylabel in [*((ax, "discounted cost") for ax in cost[:len(labels)]), (cvar, "discounted cost"),
+                       (lam, "lambda")]:
         ax.set_xlabel("environment steps")
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{task} (RR {rr_text(rr)}): {title}", fontsize=9)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    fig.tight_layout()
+    if cost[0].lines:  # the same three line styles in every method's panel: one legend says which is which
+        cost[0].legend(cost[0].lines[:3], ["met", "critic CVaR", "critic Q_c"], fontsize=7)
+    handles, names = cvar.get_legend_handles_labels()
+    bottom.legend(handles, names, loc="outside right upper", fontsize=7)
     fig.savefig(path, dpi=args.dpi)
     plt.close(fig)
 

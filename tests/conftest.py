@@ -66,11 +66,11 @@ def stop_at_the_second_checkpoint(R, flags, tmp_path, monkeypatch):
     R.main(flags + ["--log-dir", whole])
     save, steps = R.save_checkpoint, []
 
-    def stopped_at_the_second(path, ens, optimizers, rb, loop, with_buffer):
+    def stopped_at_the_second(path, ens, optimizers, rb, loop):
         steps.append(loop.global_step)
         if len(steps) == 2:
             raise KeyboardInterrupt
-        save(path, ens, optimizers, rb, loop, with_buffer)
+        save(path, ens, optimizers, rb, loop)
 
     monkeypatch.setattr(R, "save_checkpoint", stopped_at_the_second)
     with pytest.raises(SystemExit):

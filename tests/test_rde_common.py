@@ -319,3 +319,22 @@ def test_each_script_reads_as_a_tutorial_within_its_length_target(script):
         return text[text.index(END_BANNER):text.index('if __name__ == "__main__":')]
     assert len(end_block(text).splitlines()) <= 170
     assert end_block(text) == end_block(open(os.path.join(ROOT, "rde_sac.py")).read())
+
+
+# ----------------------------------------------------------------------------- the environments
+@pytest.mark.parametrize("script, make_args", [
+    ("rde_sac", ("Pendulum-v1",)), ("rde_sac", ("dm_control/cheetah-run-v0",)),
+    ("rde_dqn", ("CartPole-v1", "classic")), ("rde_dqn", ("MiniGrid-DoorKey-5x5-v0", "minigrid")),
+    ("rde_dqn", ("ALE/Pong-v5", "atari")), ("rde_wcsac", ("PendulumSpeedLimit",)),
+    ("rde_wcsac", ("HopperSpeedLimit",))])
+def test_gymnasiums_check_env_passes_on_the_environments_the_scripts_build(script, make_args):
+    """Every wrapper the scripts put on a task can be recreated from its arguments (RecordConstructorArgs) and keeps
+    gymnasium's API. Safety-Gymnasium's own tasks fail check_env's seeding check inside the package (its reset does
+    not seed the Env's np_random): test_safety_gymnasium.py pins that."""
+    import warnings
+    from gymnasium.utils.env_checker import check_env
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # its advice (unbounded boxes, a wrapped env): not failures
+        env = load(script).make_env(*make_args)
+        check_env(env, skip_render_check=True)
+        env.close()

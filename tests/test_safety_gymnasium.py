@@ -108,3 +108,20 @@ def test_a_tiny_rde_wcsac_run_on_a_real_task_updates_resets_and_logs_its_costs(t
     assert config["env_id"] == "safety_gymnasium:SafetyPointButton1-v0" and config["episode_length"] == 1000
     assert math.isclose(config["cost_budget"], 2.499892, rel_tol=1e-6) and config["target_entropy"] == -2.0
     assert config["method"] == "RDE+WCSAC"
+
+
+def test_check_env_stops_at_the_packages_own_reset_seeding_with_our_wrappers_and_without():
+    """gymnasium's check_env on the paper's task fails inside Safety-Gymnasium 1.0.0 (its reset(seed=...) seeds a
+    generator of its own, not the Env's np_random), the same with the scripts' wrappers as on the bare task; the
+    wrappers themselves can be recreated from their arguments (RecordConstructorArgs), as check_env wants."""
+    import gymnasium as gym
+    import warnings
+    from gymnasium.utils.env_checker import check_env
+    why = "random number generator to have been generated given a seed was passed to reset"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for env in [R.make_env("safety_gymnasium:SafetyPointGoal1-v0"), safety_gymnasium.make("SafetyPointGoal1-v0")]:
+            with pytest.raises(AssertionError, match=why):
+                check_env(env, skip_render_check=True)
+    step = R.make_env("safety_gymnasium:SafetyPointGoal1-v0").env
+    assert isinstance(step, R.SafetyGymnasiumStep) and isinstance(step, gym.utils.RecordConstructorArgs)
