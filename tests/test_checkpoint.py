@@ -142,7 +142,7 @@ def test_a_signal_checkpoints_at_the_episodes_end_and_the_resumed_run_writes_the
     with one line naming --resume, and the resumed run's logs are the uninterrupted run's."""
     script, ref_dir = reference
     R, run_dir, calls = load(script), str(tmp_path / "signalled"), []
-    due = R.num_updates_due  # asked at every step (twice once learning starts)
+    due, handler = R.num_updates_due, signal.getsignal(signal.SIGINT)  # (ignored where pytest runs in the background)
 
     def signalled(*args):  # about step 500: past the first checkpoint, in the middle of an episode
         calls.append(1)
@@ -153,7 +153,7 @@ def test_a_signal_checkpoints_at_the_episodes_end_and_the_resumed_run_writes_the
     with pytest.raises(SystemExit) as stop:
         R.main(TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", run_dir])
     monkeypatch.undo()
-    assert stop.value.code == 128 + signum and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert stop.value.code == 128 + signum and signal.getsignal(signal.SIGINT) is handler  # restored, as it was
     at = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["global_step"]
     episode_ends = [int(r["global_step"]) for r in read_csv(os.path.join(ref_dir, "progress.csv"))]
     assert at in episode_ends and at == int(read_csv(os.path.join(run_dir, "progress.csv"))[-1]["global_step"]) < TOTAL

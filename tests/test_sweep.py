@@ -545,7 +545,9 @@ def test_a_shell_script_running_the_sweep_stops_with_it(signal_stub, tmp_path):
                         "--run", "--seeds", "1", "--root"])
     script.write_text(f"{sweep} {tmp_path}/one\n{sweep} {tmp_path}/two\n")
     shell = subprocess.Popen(["bash", "-c", f"bash {script}"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, start_new_session=True)  # its own process group, for the Ctrl-C
+                             text=True, start_new_session=True,  # its own process group, for the Ctrl-C
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as from a terminal,
+    # also where this test runs as a background job (whose shell has SIGINT ignored, which its children inherit)
     started(tmp_path / "one/stub/e/SAC_rr1/seed1", shell)
     os.killpg(shell.pid, signal.SIGINT)
     finish(shell)
