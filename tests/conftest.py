@@ -32,6 +32,16 @@ def run_cli(script, *args, cwd=None):
                           capture_output=True, text=True, cwd=cwd, timeout=300)
 
 
+def run_with_hook(tmp_path, script, hook, *args):
+    """A script run on the command line with `hook` as a sitecustomize.py on its PYTHONPATH: code that patches the
+    process before the script starts (a full disk, a read-only folder), as a monkeypatch does in-process."""
+    folder = tmp_path / "hook"
+    folder.mkdir()
+    (folder / "sitecustomize.py").write_text(hook)
+    return subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *map(str, args)], capture_output=True,
+                          text=True, env={**os.environ, "PYTHONPATH": str(folder)}, timeout=600)
+
+
 @pytest.fixture
 def tmp_run(tmp_path):
     return str(tmp_path / "run")

@@ -13,7 +13,7 @@ import time
 import pytest
 import torch
 
-from conftest import ROOT, load, read_csv, run_cli, stop_at_the_second_checkpoint, unfinished
+from conftest import ROOT, load, read_csv, run_cli, run_with_hook, stop_at_the_second_checkpoint, unfinished
 
 # Per script: tiny flags whose episodes end every few hundred steps, with resets and evaluations
 # on both sides of the checkpoints (every 400 steps, written at the next episode end).
@@ -219,16 +219,8 @@ def test_a_full_disk_during_a_checkpoint_is_one_line_and_the_one_before_stays_wh
     script, ref_dir = reference
     R = load(script)
     run_dir = str(tmp_path / "full")
-    real_save, calls = torch.save, []
-
-    def the_disk_fills_on_the_second(obj, f, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 1:
-            return real_save(obj, f, *args, **kwargs)
-        f.write(b"\x80\x02part of a checkpoint")
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    monkeypatch.setattr(R.torch, "save", the_disk_fills_on_the_second)
+    calls = []
+    monkeypatch.setattr(R.torch, "save", second_save_fails(calls, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))))
     with pytest.raises(SystemExit) as stop:
         R.main(TINY[script] + ["--total-timesteps", str(TOTAL), "--log-dir", run_dir])
     monkeypatch.undo()
@@ -243,19 +235,13 @@ def test_a_full_disk_is_one_line_on_the_command_line_too(script, tmp_path):
     """The same through the CLI, with the disk made full for model.pt (sitecustomize patches torch.save): stderr is
     one line, exit 2, no traceback."""
     run_dir = str(tmp_path / "run")
-    hook = tmp_path / "hook"
-    hook.mkdir()
-    (hook / "sitecustomize.py").write_text(
-        "import errno, os, torch\n"
-        "real = torch.save\n"
-        "def save(obj, f, *a, **k):\n"
-        "    if getattr(f, 'name', '').endswith('model.pt.tmp'):\n"
-        "        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))\n"
-        "    return real(obj, f, *a, **k)\n"
-        "torch.save = save\n")
-    env = {**os.environ, "PYTHONPATH": str(hook)}
-    r = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--total-timesteps", "300",
-                        "--log-dir", run_dir], capture_output=True, text=True, env=env, timeout=600)
+    r = run_with_hook(tmp_path, script, "import errno, os, torch\n"
+                      "real = torch.save\n"
+                      "def save(obj, f, *a, **k):\n"
+                      "    if getattr(f, 'name', '').endswith('model.pt.tmp'):\n"
+                      "        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))\n"
+                      "    return real(obj, f, *a, **k)\n"
+                      "torch.save = save\n", *TINY[script], "--total-timesteps", "300", "--log-dir", run_dir)
     lines = r.stderr.strip().splitlines()
     model = os.path.join(run_dir, "model.pt")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
@@ -291,33 +277,35 @@ def test_a_read_only_run_folder_is_one_line_before_anything_is_written(script, t
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_the_read_only_message_is_one_line_on_the_command_line(script, tmp_path):
-    hook = tmp_path / "hook"
-    hook.mkdir()
     run_dir = str(tmp_path / "ro")
     os.mkdir(run_dir)
-    (hook / "sitecustomize.py").write_text(
-        f"import os\nreal = os.access\nos.access = lambda p, m, **k: p != {run_dir!r} and real(p, m, **k)\n")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *TINY[script], "--log-dir", run_dir],
-                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(hook)}, timeout=600)
+    r = run_with_hook(tmp_path, script, f"import os\nreal = os.access\n"
+                      f"os.access = lambda p, m, **k: p != {run_dir!r} and real(p, m, **k)\n",
+                      *TINY[script], "--log-dir", run_dir)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"{script}.py: error: cannot use {run_dir} as a run folder (it is read-only)"], r.stderr
     assert os.listdir(run_dir) == []
+
+
+def second_save_fails(calls, failure):
+    """A torch.save that writes the first checkpoint whole and, at the second, part of one, then raises `failure`."""
+    real_save = torch.save
+
+    def save(obj, f, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            return real_save(obj, f, *args, **kwargs)
+        f.write(b"\x80\x02part of a checkpoint")
+        raise failure
+    return save
 
 
 def test_an_interrupted_checkpoint_write_leaves_the_previous_one_usable(reference, tmp_path, monkeypatch):
     script, _ = reference
     R = load(script)
     run_dir = str(tmp_path / "atomic")
-    real_save, calls = torch.save, []
-
-    def second_write_dies_half_way(obj, f, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 1:
-            return real_save(obj, f, *args, **kwargs)
-        f.write(b"\x80\x02half a checkpoint")
-        raise KeyboardInterrupt  # the process is stopped while writing its second checkpoint
-
-    monkeypatch.setattr(R.torch, "save", second_write_dies_half_way)
+    calls = []  # the process is stopped while writing its second checkpoint
+    monkeypatch.setattr(R.torch, "save", second_save_fails(calls, KeyboardInterrupt()))
     with pytest.raises(SystemExit):
         R.main(TINY[script] + ["--total-timesteps", "1000", "--log-dir", run_dir])
     monkeypatch.undo()
