@@ -136,8 +136,6 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x, member=None):
         w, b = (self.weight, self.bias) if member is None else (self.weight[member], self.bias[member])
-        if w.shape[-1] == 1:  # a critic's output: elementwise is several times faster on a CPU than a 1-column bmm
-            return (x * w.transpose(-1, -2)).sum(-1, keepdim=True) + b
         return x @ w + b
 
 
