@@ -26,10 +26,10 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
-def run_cli(script, *args, cwd=None):
-    """Run a script as a user would, in a subprocess; returns the CompletedProcess."""
+def run_cli(script, *args, cwd=None, env=None, timeout=300):
+    """Run a script as a user would, in a subprocess (env: None, this process's); returns the CompletedProcess."""
     return subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd, timeout=300)
+                          capture_output=True, text=True, cwd=cwd, env=env, timeout=timeout)
 
 
 def run_with_hook(tmp_path, script, hook, *args):
@@ -38,8 +38,7 @@ def run_with_hook(tmp_path, script, hook, *args):
     folder = tmp_path / "hook"
     folder.mkdir()
     (folder / "sitecustomize.py").write_text(hook)
-    return subprocess.run([sys.executable, os.path.join(ROOT, f"{script}.py"), *map(str, args)], capture_output=True,
-                          text=True, env={**os.environ, "PYTHONPATH": str(folder)}, timeout=600)
+    return run_cli(script, *args, env={**os.environ, "PYTHONPATH": str(folder)}, timeout=600)
 
 
 @pytest.fixture
